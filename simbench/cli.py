@@ -1,0 +1,64 @@
+"""The `simbench` command.
+
+Each area contributes its subcommands through an `add_commands(subparsers)` function in its
+own `commands` module, so the CLI grows without one file owning every option. User mistakes
+(`SimbenchError`) print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from simbench import __version__
+from simbench.errors import SimbenchError
+
+# Modules that define `add_commands(subparsers)`; missing ones are skipped so that a partial
+# install still runs.
+COMMAND_MODULES = (
+    "simbench.roads.commands",
+    "simbench.traffic.commands",
+    "simbench.data.commands",
+    "simbench.models.commands",
+    "simbench.env.commands",
+    "simbench.bench",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own errors: one line, exit 2
+        self.exit(2, f"simbench: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="simbench", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"simbench {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        module.add_commands(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except SimbenchError as exc:
+        print(f"simbench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("simbench: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""`simbench roads show|stats`: build a road map from a source and plot or summarise it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from simbench.cli_args import add_seed, output_path, params_from_args, parse_pose
+from simbench.roads.patch import BevRange
+from simbench.roads.source import RoadBuild, make_road_source
+from simbench.scenario import load_scenario
+
+
+def _add_source_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--source", help="road source name (procedural, sumo, highway, nuscenes)")
+    p.add_argument("--scenario", help="take the [road] table of this scenario file or preset")
+    p.add_argument("--param", "-p", action="append", metavar="KEY=VALUE", help="source option")
+    p.add_argument("--generator", help="sumo: netgenerate kind (grid, spider, random)")
+    p.add_argument("--net", help="sumo: an existing .net.xml file")
+    p.add_argument("--env", help="highway: a highway-env id, e.g. roundabout-v0")
+    p.add_argument("--workdir", help="keep intermediate files (SUMO networks) here")
+    add_seed(p)
+
+
+def build_from_args(args: argparse.Namespace, workdir: Path) -> RoadBuild:
+    """Resolve the road source and its options from the command line, then build."""
+    source, params = "procedural", {}
+    if args.scenario:
+        scenario = load_scenario(args.scenario)
+        source, params = scenario.road.source, dict(scenario.road.params)
+    if args.source:
+        source = args.source
+    if args.generator:
+        params["generator"] = args.generator
+    if args.net:
+        params["generator"] = "file"
+        params["net_file"] = str(Path(args.net).resolve())
+    if args.env:
+        params["env"] = args.env
+    params.update(params_from_args(args.param))
+    road_source = make_road_source(source, params)
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed))
+    return road_source.build(workdir, rng)
+
+
+def _with_workdir(args: argparse.Namespace, fn):
+    if args.workdir:
+        wd = Path(args.workdir)
+        wd.mkdir(parents=True, exist_ok=True)
+        return fn(wd)
+    with tempfile.TemporaryDirectory(prefix="simbench-roads-") as tmp:
+        return fn(Path(tmp))
+
+
+def _show(args: argparse.Namespace) -> int:
+    from simbench.roads.plot import plot_road_map
+
+    out = output_path(args.out)
+
+    def run(wd: Path) -> int:
+        build = build_from_args(args, wd)
+        pose = np.array(parse_pose(args.ego)) if args.ego else None
+        plot_road_map(build.road_map, out, ego_pose=pose, bev=BevRange())
+        print(f"wrote {out}")
+        return 0
+
+    return _with_workdir(args, run)
+
+
+def _stats(args: argparse.Namespace) -> int:
+    def run(wd: Path) -> int:
+        stats = build_from_args(args, wd).road_map.stats()
+        if args.json:
+            print(json.dumps(stats, sort_keys=True))
+        else:
+            for name, s in stats.items():
+                print(f"{name:13s} {s['count']:6d} elements {s['length_m']:10.1f} m")
+        return 0
+
+    return _with_workdir(args, run)
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    roads = sub.add_parser("roads", help="build, plot and summarise road maps")
+    rsub = roads.add_subparsers(dest="roads_command", required=True)
+    show = rsub.add_parser("show", help="PNG of a road map, elements coloured by class")
+    _add_source_args(show)
+    show.add_argument("--out", default="roads.png", help="output PNG (default %(default)s)")
+    show.add_argument("--ego", help="draw the 60x30 m ego patch at X,Y,YAW")
+    show.set_defaults(func=_show)
+    stats = rsub.add_parser("stats", help="count and total length per class")
+    _add_source_args(stats)
+    stats.add_argument("--json", action="store_true", help="print JSON")
+    stats.set_defaults(func=_stats)
