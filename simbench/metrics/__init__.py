@@ -1,0 +1,1 @@
+"""Metrics: map AP, calibration, forecasting, safety."""

@@ -1,0 +1,1 @@
+"""Torch models: the online mapper and the trajectory predictor."""

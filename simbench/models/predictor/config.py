@@ -1,0 +1,68 @@
+"""Configuration of the HiVT-style predictor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from simbench.config import check_choice, check_range
+from simbench.errors import ConfigError
+
+MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank")
+CONFIDENCE_MODES = ("film", "concat", "none")
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """HiVT-style predictor.
+
+    embed_dim: D, width of every embedding (HiVT-64 uses 64).
+    num_heads: attention heads. temporal_layers / global_layers: transformer depths.
+    num_modes: K mixture components. history_steps / future_steps: 10 Hz steps (20 / 30:
+        the current state plus 2 s of history, 3 s of future).
+    local_radius: metres; agents and map points farther than this from an agent are masked
+        out of its local attention.
+    map_rank: R, rank of the map low-rank factors carried per point (features 4 + 2R).
+    map_uncertainty: which map uncertainty enters the point features: "none" (means only),
+        "diag" (σ²x, σ²y), "full2x2" (plus the x–y covariance), "lowrank" (plus l_x, l_y).
+    confidence: how the element's class confidence enters: FiLM, concatenation, or not.
+    map_embed_dim: D_e, width of the map point embedding (128 in the paper).
+    """
+
+    embed_dim: int = 64
+    num_heads: int = 8
+    temporal_layers: int = 4
+    global_layers: int = 3
+    num_modes: int = 6
+    history_steps: int = 20
+    future_steps: int = 30
+    local_radius: float = 50.0
+    map_rank: int = 8
+    map_uncertainty: str = "lowrank"
+    confidence: str = "film"
+    map_embed_dim: int = 128
+    dropout: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_range("predictor.embed_dim", self.embed_dim, 8, 1024)
+        check_range("predictor.num_heads", self.num_heads, 1, 64)
+        if self.embed_dim % self.num_heads:
+            raise ConfigError(
+                f"predictor.embed_dim ({self.embed_dim}) must be divisible by "
+                f"predictor.num_heads ({self.num_heads})"
+            )
+        check_range("predictor.temporal_layers", self.temporal_layers, 1, 16)
+        check_range("predictor.global_layers", self.global_layers, 0, 16)
+        check_range("predictor.num_modes", self.num_modes, 1, 64)
+        check_range("predictor.history_steps", self.history_steps, 1, 200)
+        check_range("predictor.future_steps", self.future_steps, 1, 200)
+        check_range("predictor.local_radius", self.local_radius, 0.0, 1000.0, lo_open=True)
+        check_range("predictor.map_rank", self.map_rank, 0, 256)
+        check_choice("predictor.map_uncertainty", self.map_uncertainty, MAP_UNCERTAINTY)
+        check_choice("predictor.confidence", self.confidence, CONFIDENCE_MODES)
+        check_range("predictor.map_embed_dim", self.map_embed_dim, 8, 1024)
+        check_range("predictor.dropout", self.dropout, 0.0, 0.9)
+
+    @property
+    def point_feature_dim(self) -> int:
+        """Per map point: [μx, μy, σ²x, σ²y, σxy, l_x (R), l_y (R)] — 5 + 2R."""
+        return 5 + 2 * self.map_rank

@@ -1,0 +1,59 @@
+"""The predictor's input: agent histories and a (predicted) map with its uncertainty."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+
+@dataclass(frozen=True)
+class PredictorInput:
+    """A padded batch of scenes, every position in one scene frame (the ego frame).
+
+    history: (B, A, H+1, 2) float, metres — positions, the last step is the current one.
+    history_valid: (B, A, H+1) bool.
+    heading: (B, A) float, radians, the current heading (defines each agent's local frame).
+    agent_mask: (B, A) bool, real (non-padding) agents with a valid current state.
+    map_mean: (B, E, N, 2) float, metres — element point means.
+    map_cov: (B, E, N, 2, 2) float, m² — per-point 2 × 2 marginal covariances (zero for a
+        deterministic or ground-truth map).
+    map_lowrank: (B, E, N, 2, R) float, metres — per-point rows of the low-rank factor
+        √κ·L (zero where a head has none).
+    map_score: (B, E) float in [0, 1] — the element's confidence for its class.
+    map_class: (B, E) int64 — class index (0..3).
+    map_mask: (B, E) bool — real elements.
+    """
+
+    history: torch.Tensor
+    history_valid: torch.Tensor
+    heading: torch.Tensor
+    agent_mask: torch.Tensor
+    map_mean: torch.Tensor
+    map_cov: torch.Tensor
+    map_lowrank: torch.Tensor
+    map_score: torch.Tensor
+    map_class: torch.Tensor
+    map_mask: torch.Tensor
+
+    def to(self, device: torch.device | str) -> PredictorInput:
+        return PredictorInput(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def transformed(self, rotation: float, translation: tuple[float, float]) -> PredictorInput:
+        """The same scene rotated by `rotation` radians and then translated (for invariance
+        tests and augmentation)."""
+        c, s = torch.cos(torch.tensor(rotation)), torch.sin(torch.tensor(rotation))
+        rot = torch.stack([torch.stack([c, -s]), torch.stack([s, c])]).to(self.history.dtype)
+        t = torch.tensor(translation, dtype=self.history.dtype)
+        return PredictorInput(
+            history=self.history @ rot.T + t,
+            history_valid=self.history_valid,
+            heading=self.heading + rotation,
+            agent_mask=self.agent_mask,
+            map_mean=self.map_mean @ rot.T + t,
+            map_cov=rot @ self.map_cov @ rot.T,
+            map_lowrank=rot @ self.map_lowrank,
+            map_score=self.map_score,
+            map_class=self.map_class,
+            map_mask=self.map_mask,
+        )
