@@ -87,13 +87,21 @@ class _CrossAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """query (..., D), keys (..., K, D), mask (..., K) bool (at least one True per row)."""
+        return self.attend(query, *self.kv(self.norm_kv(keys)).chunk(2, -1), mask)
+
+    def attend(
+        self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Attention with precomputed keys/values k, v (..., K, D)."""
         *lead, d = query.shape
         h = self.heads
-        q = self.q(self.norm_q(query)).reshape(*lead, h, 1, d // h)
-        k, v = self.kv(self.norm_kv(keys)).chunk(2, -1)
-        k = k.reshape(*lead, -1, h, d // h).transpose(-2, -3)
-        v = v.reshape(*lead, -1, h, d // h).transpose(-2, -3)
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[..., None, None, :])
+        q = self.q(self.norm_q(query)).reshape(*lead, h, d // h) * (d // h) ** -0.5
+        k = k.reshape(*k.shape[:-1], h, d // h)
+        v = v.reshape(*v.shape[:-1], h, d // h)
+        # One query per row: plain einsums beat the fused kernel's per-row overhead on CPU.
+        scores = torch.einsum("...hc,...khc->...kh", q, k)
+        scores = scores.masked_fill(~mask[..., None], float("-inf"))
+        att = torch.einsum("...kh,...khc->...hc", scores.softmax(-2), v)
         x = query + self.drop(self.out(att.reshape(*lead, d)))
         return x + self.drop(self.ff(x))
 
@@ -123,26 +131,36 @@ class MapPointEncoder(nn.Module):
         """Per agent and point: (B, A, E, N, 5 + 2R) in the agent's frame."""
         cfg = self.cfg
         rel = inp.map_mean[:, None] - origin[:, :, None, None]  # (B, A, E, N, 2)
-        rt = rot.transpose(-1, -2)[:, :, None, None]  # scene -> local, (B, A, 1, 1, 2, 2)
-        mu = (rt @ rel[..., None])[..., 0]
-        feats = [mu]
-        zeros = mu.new_zeros((*mu.shape[:-1], 1))
+        # Rotation into the agent frame, written out elementwise: tiny batched matmuls are slow.
+        c = rot[:, :, None, None, 0, 0]  # cos θ, (B, A, 1, 1)
+        s = rot[:, :, None, None, 1, 0]  # sin θ
+        mu_x = c * rel[..., 0] + s * rel[..., 1]
+        mu_y = -s * rel[..., 0] + c * rel[..., 1]
+        feats = [mu_x[..., None], mu_y[..., None]]
+        zeros = mu_x.new_zeros((*mu_x.shape, 1))
         if cfg.map_uncertainty == "none":
-            cov_part = [zeros, zeros, zeros]
+            feats += [zeros, zeros, zeros]
         else:
-            cov = rt @ inp.map_cov[:, None] @ rt.transpose(-1, -2)
-            xy = cov[..., 0, 1:2] if cfg.map_uncertainty != "diag" else zeros
-            cov_part = [cov[..., 0, 0:1], cov[..., 1, 1:2], xy]
-        feats += cov_part
+            sxx = inp.map_cov[:, None, ..., 0, 0]
+            syy = inp.map_cov[:, None, ..., 1, 1]
+            sxy = inp.map_cov[:, None, ..., 0, 1]
+            lxx = c * c * sxx + 2 * c * s * sxy + s * s * syy
+            lyy = s * s * sxx - 2 * c * s * sxy + c * c * syy
+            lxy = (c * c - s * s) * sxy + c * s * (syy - sxx)
+            xy = lxy[..., None] if cfg.map_uncertainty != "diag" else zeros
+            feats += [lxx[..., None], lyy[..., None], xy]
         r = cfg.map_rank
         if r:
             lr = inp.map_lowrank[..., :r]
             if cfg.map_uncertainty == "lowrank" and lr.shape[-1] > 0:
-                lr = rt @ lr[:, None]  # (B, A, E, N, 2, R')
-                lr = F.pad(lr, (0, r - lr.shape[-1]))
-                feats += [lr[..., 0, :], lr[..., 1, :]]
+                lr = F.pad(lr, (0, r - lr.shape[-1]))[:, None]  # (B, 1, E, N, 2, R)
+                cr, sr = c[..., None], s[..., None]
+                feats += [
+                    cr * lr[..., 0, :] + sr * lr[..., 1, :],
+                    -sr * lr[..., 0, :] + cr * lr[..., 1, :],
+                ]
             else:
-                feats.append(mu.new_zeros((*mu.shape[:-1], 2 * r)))
+                feats.append(mu_x.new_zeros((*mu_x.shape, 2 * r)))
         return torch.cat(feats, -1)
 
     def forward(self, inp: PredictorInput, origin: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
@@ -151,10 +169,12 @@ class MapPointEncoder(nn.Module):
         score = inp.map_score[:, None, :, None, None]  # (B, 1, E, 1, 1): shared by all agents
         if self.cfg.confidence == "concat":
             f = torch.cat([f, score.expand(*f.shape[:-1], 1)], -1)
-        emb = self.point(f)
+        emb = self.point(f).amax(-2)  # (B, A, E, D_e)
         if self.cfg.confidence == "film":
+            # ReLU(γ) ≥ 0, so FiLM commutes with the max over points: apply it per element.
+            score = score[..., 0, :]
             emb = F.relu(self.gamma(score)) * emb + self.beta(score)
-        emb = emb.amax(-2) + self.class_embed(inp.map_class.clamp(0, 3))[:, None]
+        emb = emb + self.class_embed(inp.map_class.clamp(0, 3))[:, None]
         return self.proj(emb)
 
 
@@ -167,7 +187,8 @@ class HiVTPredictor(nn.Module):
         d = cfg.embed_dim
         self.center = _mlp(2, d)  # own displacement per step
         # relative position + neighbour displacement; no LayerNorm: A²T tokens dominate the cost
-        self.neighbor = nn.Sequential(nn.Linear(4, d), nn.ReLU(), nn.Linear(d, d))
+        # (emits keys and values directly, saving a D x D layer on A²T tokens)
+        self.neighbor = nn.Sequential(nn.Linear(4, d), nn.ReLU(), nn.Linear(d, 2 * d))
         self.aa = _CrossAttention(d, cfg.num_heads, cfg.dropout, norm_keys=False)
         self.time_pos = nn.Parameter(torch.zeros(cfg.history_steps + 1, d))
         self.cls_token = nn.Parameter(torch.zeros(1, 1, d))
@@ -211,7 +232,7 @@ class HiVTPredictor(nn.Module):
         rel = pos_t[:, None] - hist[:, :, :, None]  # p_j - p_i at t: (B, A_i, T, A_j, 2)
         rel_local = torch.einsum("bxij,bxtyj->bxtyi", rt, rel)
         nbr_disp = torch.einsum("bxij,btyj->bxtyi", rt, disp.transpose(1, 2))
-        keys = self.neighbor(torch.cat([rel_local, nbr_disp], -1))  # (B, A_i, T, A_j, D)
+        k, v = self.neighbor(torch.cat([rel_local, nbr_disp], -1)).chunk(2, -1)
         close = rel.norm(dim=-1) < cfg.local_radius
         valid_t = valid.transpose(1, 2)  # (B, T, A)
         pair_ok = valid[:, :, :, None] & valid_t[:, None] & close
@@ -220,7 +241,7 @@ class HiVTPredictor(nn.Module):
         eye = torch.eye(a, dtype=torch.bool, device=hist.device)[None, :, None, :]
         mask = pair_ok | eye
         center = self.center(disp_local)  # (B, A, T, D)
-        x = self.aa(center, keys, mask)  # (B, A, T, D)
+        x = self.aa.attend(center, k, v, mask)  # (B, A, T, D)
 
         # Temporal transformer over steps, with a CLS token.
         x = x + self.time_pos[-t:]
