@@ -41,7 +41,7 @@ TRAFFIC_BACKENDS: Registry[type[TrafficBackend]] = Registry("traffic backend")
 def make_traffic_backend(name: str, params: dict[str, Any] | None = None) -> TrafficBackend:
     import importlib
 
-    for module in ("sumo", "highway"):
+    for module in ("sumo", "highway", "nuscenes"):
         try:
             importlib.import_module(f"simbench.traffic.{module}")
         except ModuleNotFoundError as exc:
