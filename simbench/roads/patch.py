@@ -6,12 +6,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, MultiLineString, Polygon, box
+from shapely.geometry import LinearRing, LineString, Polygon, box
 from shapely.strtree import STRtree
 
 from simbench.config import check_range
 from simbench.errors import ConfigError
-from simbench.geometry import resample_polyline, world_to_ego
+from simbench.geometry import rotation
 from simbench.roads.types import MapClass, RoadMap
 
 
@@ -96,7 +96,11 @@ class PatchExtractor:
     """Cuts map patches out of a `RoadMap` around ego poses.
 
     Build once per map (it indexes the elements in an STRtree); `extract` is then
-    O(elements near the ego).
+    O(elements near the ego), vectorised over them.
+
+    Closed pedestrian crossings are areas: clipped as polygons, each piece closed along the
+    patch edge. Other closed elements (boundary rings) are contours: clipped as lines, as in
+    MapTR, and stay closed only when the whole ring lies inside the patch.
     """
 
     def __init__(self, road_map: RoadMap, bev: BevRange | None = None, num_points: int = 20):
@@ -105,13 +109,25 @@ class PatchExtractor:
         self.road_map = road_map
         self.bev = bev or BevRange()
         self.num_points = num_points
-        self._geoms = [
-            Polygon(e.points) if e.closed and len(e.points) >= 4 else LineString(e.points)
-            for e in road_map.elements
-        ]
+        els = road_map.elements
+        self._area = np.array(
+            [e.closed and e.cls == MapClass.PED_CROSSING and len(e.points) >= 4 for e in els],
+            bool,
+        )
+        self._ring = np.array([e.closed and len(e.points) >= 4 for e in els], bool) & ~self._area
+        self._geoms = np.array(
+            [
+                Polygon(e.points)
+                if area
+                else LinearRing(e.points)
+                if ring
+                else LineString(e.points)
+                for e, area, ring in zip(els, self._area, self._ring)
+            ],
+            dtype=object,
+        )
         self._tree = STRtree(self._geoms)
-        self._classes = np.array([int(e.cls) for e in road_map.elements], np.int64)
-        self._closed = np.array([e.closed for e in road_map.elements], bool)
+        self._classes = np.array([int(e.cls) for e in els], np.int64)
 
     def extract(self, ego_pose: np.ndarray) -> MapPatch:
         """The patch at `ego_pose` = (x, y, yaw), world frame."""
@@ -119,58 +135,71 @@ class PatchExtractor:
         n = self.num_points
         # World-frame query box: the rotated patch's circumscribing circle is cheap and safe.
         r = self.bev.radius
-        cand = self._tree.query(box(pose[0] - r, pose[1] - r, pose[0] + r, pose[1] + r))
-        cand = np.sort(cand)
-        patch_poly = self.bev.polygon()
-        classes, points, closed, src = [], [], [], []
-        if len(cand):
-            local = []
-            for i in cand:
-                g = self._geoms[i]
-                coords = np.asarray(
-                    g.exterior.coords if isinstance(g, Polygon) else g.coords, np.float64
-                )
-                local.append(world_to_ego(coords, pose))
-            geoms = [
-                Polygon(c)
-                if self._closed[i] and isinstance(self._geoms[i], Polygon)
-                else LineString(c)
-                for i, c in zip(cand, local)
-            ]
-            clipped = shapely.intersection(np.array(geoms, dtype=object), patch_poly)
-            for i, g in zip(cand, clipped):
-                for piece, is_closed in _pieces(g):
-                    pts = resample_polyline(piece, n)
-                    classes.append(self._classes[i])
-                    points.append(pts)
-                    closed.append(is_closed)
-                    src.append(i)
+        cand = np.sort(self._tree.query(box(pose[0] - r, pose[1] - r, pose[0] + r, pose[1] + r)))
+        rot = rotation(float(pose[2]))
+        local = shapely.transform(self._geoms[cand], lambda c: (c - pose[:2]) @ rot)
+        b = self.bev
+        # Rectangle clipping is exact for lines and for the convex crossing polygons, and an
+        # order of magnitude faster than a general overlay.
+        clipped = shapely.clip_by_rect(local, b.x_min, b.y_min, b.x_max, b.y_max)
+        ring = self._ring[cand]
+        if ring.any():
+            # A ring clipped across its start point comes back as two lines: join them.
+            clipped[ring] = shapely.line_merge(clipped[ring], directed=True)
+        parts, owner = _flat_parts(clipped)
+        src = cand[owner]
+        kind = shapely.get_type_id(parts)
+        is_poly = kind == shapely.GeometryType.POLYGON
+        is_line = (kind == shapely.GeometryType.LINESTRING) | (
+            kind == shapely.GeometryType.LINEARRING
+        )
+        keep = np.where(self._area[src], is_poly & (shapely.area(parts) > 1e-6), is_line & ~is_poly)
+        keep &= shapely.length(parts) > 1e-6
+        parts, src, is_poly = parts[keep], src[keep], is_poly[keep]
+        lines = np.where(is_poly, shapely.get_exterior_ring(parts), parts)
+        closed = is_poly | (self._ring[src] & shapely.is_closed(lines))
         return MapPatch(
-            classes=np.array(classes, np.int64),
-            points=np.array(points, np.float64).reshape(-1, n, 2),
-            closed=np.array(closed, bool),
-            source_index=np.array(src, np.int64),
+            classes=self._classes[src],
+            points=_resample_many(lines, n),
+            closed=closed,
+            source_index=src.astype(np.int64),
             ego_pose=pose,
             bev=self.bev,
         )
 
 
-def _pieces(geom) -> list[tuple[np.ndarray, bool]]:
-    """Polylines of a clipped geometry: lines stay open, polygons give closed exteriors."""
-    if geom.is_empty:
-        return []
-    if isinstance(geom, LineString):
-        c = np.asarray(geom.coords)
-        return [(c, False)] if len(c) >= 2 and geom.length > 1e-6 else []
-    if isinstance(geom, Polygon):
-        c = np.asarray(geom.exterior.coords)
-        return [(c, True)] if geom.area > 1e-6 else []
-    if isinstance(geom, (MultiLineString,)) or hasattr(geom, "geoms"):
-        out: list[tuple[np.ndarray, bool]] = []
-        for g in geom.geoms:
-            out.extend(_pieces(g))
-        return out
-    return []
+def _flat_parts(geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Single-part geometries of `geoms` (multi-parts and collections exploded, two levels
+    deep) and the index of the geometry each came from, in order."""
+    parts, owner = shapely.get_parts(geoms, return_index=True)
+    inner, inner_owner = shapely.get_parts(parts, return_index=True)
+    return inner, owner[inner_owner]
+
+
+def _resample_many(lines: np.ndarray, n: int) -> np.ndarray:
+    """`resample_polyline` of every line in `lines` (K,) at once: (K, n, 2) float64.
+
+    All vertices go on one cumulative-arclength axis, the lines one unit apart, so a single
+    interpolation resamples them all.
+    """
+    if len(lines) == 0:
+        return np.zeros((0, n, 2), np.float64)
+    coords, idx = shapely.get_coordinates(lines, return_index=True)
+    seg = np.linalg.norm(np.diff(coords, axis=0), axis=1)
+    same = idx[1:] == idx[:-1]
+    keep = np.concatenate([[True], ~same | (seg > 1e-9)])  # drop repeated vertices
+    coords, idx = coords[keep], idx[keep]
+    seg = np.where(idx[1:] == idx[:-1], np.linalg.norm(np.diff(coords, axis=0), axis=1), 1.0)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    first = np.searchsorted(idx, np.arange(len(lines)))
+    last = np.concatenate([first[1:], [len(idx)]]) - 1
+    s0, s1 = cum[first], cum[last]
+    targets = s0[:, None] + (s1 - s0)[:, None] * np.linspace(0.0, 1.0, n)
+    out = np.stack(
+        [np.interp(targets, cum, coords[:, 0]), np.interp(targets, cum, coords[:, 1])], -1
+    )
+    out[:, 0], out[:, -1] = coords[first], coords[last]
+    return out
 
 
 __all__ = ["BevRange", "MapClass", "MapPatch", "PatchExtractor", "equivalent_orderings"]
