@@ -1,0 +1,5 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<edges xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" xsi:noNamespaceSchemaLocation="http://sumo.dlr.de/xsd/edges_file.xsd">
+    <edge id="ab" from="a" to="b" numLanes="2" speed="13.89" width="3.5"/>
+    <edge id="ba" from="b" to="a" numLanes="2" speed="13.89" width="3.5"/>
+</edges>
