@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "simbench.traffic.commands",
     "simbench.data.commands",
     "simbench.models.commands",
+    "simbench.models.predictor.commands",
     "simbench.env.commands",
     "simbench.bench",
 )
@@ -43,7 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
             if exc.name == name:
                 continue
             raise
-        module.add_commands(sub)
+        add = getattr(module, "add_commands", None)
+        if add is not None:  # an area may exist before it has commands
+            add(sub)
     return parser
 
 

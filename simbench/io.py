@@ -14,6 +14,13 @@ import numpy as np
 from simbench.errors import InputFileError
 
 
+def _umask_mode() -> int:
+    """The mode a plain `open()` would give a new file (mkstemp's temp files are 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write `data` to `path` atomically: a temp file in the same directory, then rename."""
     path = Path(path)
@@ -23,6 +30,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -45,7 +53,9 @@ def atomic_savez(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
             for name in sorted(arrays):
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
                 with zf.open(info, "w", force_zip64=True) as f:
-                    np.lib.format.write_array(f, np.ascontiguousarray(arrays[name]))
+                    # asarray, not ascontiguousarray: the latter turns 0-d arrays into 1-d.
+                    np.lib.format.write_array(f, np.asarray(arrays[name], order="C"))
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

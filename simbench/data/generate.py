@@ -1,0 +1,276 @@
+"""`generate_dataset`: a scenario → sharded keyframes + `manifest.json`, resumable and parallel.
+
+Work is split into shards of `dataset.scenes_per_shard` consecutive scenes. Each shard is
+made by one process (libsumo is per-process, so a worker runs one scene at a time), written
+atomically, then recorded in the progress journal. A rerun after a crash or a kill skips the
+shards whose file matches the checksum in the journal and makes the rest; the manifest is
+written last. Because every scene seeds itself from (root seed, scene index), the bytes of
+every shard and of the manifest do not depend on the number of workers or on interruptions.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import importlib
+import multiprocessing
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from simbench.config import replace
+from simbench.data.journal import JOURNAL_NAME, Journal
+from simbench.data.manifest import (
+    MANIFEST_NAME,
+    ShardRecord,
+    build_manifest,
+    fingerprint,
+    fingerprint_difference,
+    keyframe_counts,
+    load_manifest,
+    shard_name,
+    shard_records,
+    write_manifest,
+)
+from simbench.data.pipeline import ScenePipeline
+from simbench.data.shard import file_sha256, write_shard
+from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    """Scenes [start, stop) of `scenario` into shard `index` under `out`."""
+
+    scenario: Scenario
+    index: int
+    start: int
+    stop: int
+    out: str
+
+
+@dataclass(frozen=True)
+class GenerateReport:
+    """What a `generate_dataset` call did: shards written now and reused from before."""
+
+    root: Path
+    manifest: dict[str, Any]
+    written: int
+    reused: int
+
+
+def with_overrides(
+    scenario: Scenario, scenes: int | None = None, seed: int | None = None
+) -> Scenario:
+    """`scenario` with `dataset.scenes` and the root seed replaced where given."""
+    if scenes is not None:
+        if scenes <= 0:
+            raise ConfigError(f"--scenes must be a positive number of scenes, got {scenes}")
+        scenario = replace(scenario, dataset=replace(scenario.dataset, scenes=scenes))
+    if seed is not None:
+        scenario = replace(scenario, seed=seed)
+    return scenario
+
+
+def plan_shards(scenario: Scenario, out: Path) -> list[ShardJob]:
+    n, per = scenario.dataset.scenes, scenario.dataset.scenes_per_shard
+    return [
+        ShardJob(scenario, j, start, min(start + per, n), str(out))
+        for j, start in enumerate(range(0, n, per))
+    ]
+
+
+def run_shard_job(job: ShardJob) -> ShardRecord:
+    """Make, write and checksum one shard (runs in a worker process or inline)."""
+    pipeline = ScenePipeline(job.scenario)
+    seed = job.scenario.seed
+    keyframes = [kf for i in range(job.start, job.stop) for kf in pipeline.scene_keyframes(i, seed)]
+    name = shard_name(job.index)
+    path = Path(job.out) / name
+    digest = write_shard(path, keyframes)
+    return ShardRecord(
+        index=job.index,
+        file=name,
+        scenes=(job.start, job.stop),
+        sha256=digest,
+        bytes=path.stat().st_size,
+        counts=keyframe_counts(keyframes, job.stop - job.start),
+    )
+
+
+def generate_dataset(
+    scenario: Scenario,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    plugins: Sequence[str] = (),
+    progress: bool = True,
+) -> GenerateReport:
+    """Generate (or finish) the dataset of `scenario` in directory `out`.
+
+    scenario: fully resolved, including `dataset.scenes` and the root `seed`.
+    workers: processes; 1 runs inline. plugins: modules imported first in every process, for
+        road sources, traffic backends or noise kernels registered outside simbench.
+    progress: a tqdm bar on stderr.
+    Raises `InputFileError` if `out` cannot be written and `DataError` if it holds a dataset
+    (complete or not) made from a different configuration.
+    """
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    import_plugins(plugins)
+    pipeline = ScenePipeline(scenario)  # validates the whole scenario before touching disk
+    fp = fingerprint(pipeline.resolved_config(), scenario.seed)
+    root = _prepare_dir(Path(out))
+    with _exclusive(root):
+        _remove_stale_temp_files(root)
+        previous = _previous_records(root, fp)
+        journal = Journal.open(root, fp)
+        previous.update(journal.records)
+        jobs = plan_shards(scenario, root)
+        done: dict[int, ShardRecord] = {}
+        for job in jobs:
+            rec = previous.get(job.index)
+            if rec is not None and _is_intact(root, rec, job):
+                done[job.index] = rec
+        pending = [job for job in jobs if job.index not in done]
+        bar = tqdm(
+            total=scenario.dataset.scenes,
+            initial=sum(r.counts["scenes"] for r in done.values()),
+            unit="scene",
+            desc="generate",
+            file=sys.stderr,
+            disable=not progress,
+        )
+        with bar:
+            for rec in _run(pending, workers, plugins):
+                journal.record(rec)
+                done[rec.index] = rec
+                bar.update(rec.counts["scenes"])
+        manifest = build_manifest(fp["config"], scenario.seed, [done[j.index] for j in jobs])
+        write_manifest(root, manifest)
+        journal.remove()
+    return GenerateReport(root, manifest, written=len(pending), reused=len(jobs) - len(pending))
+
+
+def _run(jobs: list[ShardJob], workers: int, plugins: Sequence[str]) -> Iterator[ShardRecord]:
+    """Run `jobs`, yielding each record as soon as its shard is on disk."""
+    if not jobs:
+        return
+    if workers == 1:
+        for job in jobs:
+            yield run_shard_job(job)
+        return
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)),
+        mp_context=context,
+        initializer=_worker_init,
+        initargs=(tuple(plugins), os.getpid()),
+    )
+    try:
+        pending = {pool.submit(run_shard_job, job) for job in jobs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in sorted(finished, key=lambda f: f.exception() is not None):
+                yield future.result()
+    except BrokenProcessPool as exc:
+        raise DataError(
+            f"a generation worker died ({exc}); rerun the same command to resume"
+        ) from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def import_plugins(plugins: Sequence[str]) -> None:
+    for name in plugins:
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise ConfigError(f"cannot import plugin module {name!r}: {exc}") from None
+
+
+def _worker_init(plugins: tuple[str, ...], parent_pid: int) -> None:
+    import_plugins(plugins)
+
+    # A worker whose parent was killed would otherwise wait for work forever.
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _prepare_dir(root: Path) -> Path:
+    if root.exists() and not root.is_dir():
+        raise InputFileError(f"output path exists and is not a directory: {root}")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=root, prefix=".write-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputFileError(f"output directory is not writable: {root} ({exc.strerror})") from None
+    ours = {MANIFEST_NAME, JOURNAL_NAME}
+    entries = [p.name for p in root.iterdir()]
+    if entries and not ours & set(entries):
+        raise DataError(f"output directory {root} is not empty and holds no simbench dataset")
+    return root
+
+
+@contextmanager
+def _exclusive(root: Path) -> Iterator[None]:
+    """Hold an advisory lock on `root` so that two runs never write the same dataset."""
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DataError(f"another `simbench generate` is writing to {root}") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _remove_stale_temp_files(root: Path) -> None:
+    # Temp files of atomic writes that a killed run left behind; never visible as shards.
+    for p in root.glob(".*.tmp"):
+        p.unlink(missing_ok=True)
+
+
+def _previous_records(root: Path, fp: dict[str, Any]) -> dict[int, ShardRecord]:
+    """Shard records of a complete dataset already in `root` with the same fingerprint."""
+    if not (root / MANIFEST_NAME).exists():
+        return {}
+    manifest = load_manifest(root)
+    diff = fingerprint_difference(manifest, fp)
+    if diff is not None:
+        raise DataError(
+            f"{root} holds a dataset made with a different {diff}; "
+            "use another --out directory or delete it"
+        )
+    return {rec.index: rec for rec in shard_records(manifest)}
+
+
+def _is_intact(root: Path, rec: ShardRecord, job: ShardJob) -> bool:
+    path = root / rec.file
+    return (
+        rec.file == shard_name(job.index)
+        and rec.scenes == (job.start, job.stop)
+        and path.is_file()
+        and path.stat().st_size == rec.bytes
+        and file_sha256(path) == rec.sha256
+    )
+
+
+__all__ = ["GenerateReport", "generate_dataset", "plan_shards", "with_overrides"]

@@ -1,0 +1,166 @@
+"""The dataset manifest (`manifest.json`): schema version, the fully resolved config, the root
+seed, counts per shard and in total, and a sha256 per shard. It is written last, so a
+directory with a manifest holds a complete dataset."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simbench import __version__
+from simbench.data.keyframe import Keyframe
+from simbench.errors import DataError
+from simbench.io import atomic_write_json
+
+SCHEMA_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+COUNT_KEYS = ("scenes", "keyframes", "gt_elements", "observed", "false_positives", "agents")
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.npz"
+
+
+def keyframe_counts(keyframes: Sequence[Keyframe], scenes: int) -> dict[str, int]:
+    """The `COUNT_KEYS` totals of a shard's keyframes."""
+    return {
+        "scenes": scenes,
+        "keyframes": len(keyframes),
+        "gt_elements": sum(len(kf.gt_classes) for kf in keyframes),
+        "observed": sum(len(kf.obs_classes) for kf in keyframes),
+        "false_positives": int(sum(np.count_nonzero(kf.obs_false_positive) for kf in keyframes)),
+        "agents": sum(len(kf.agents_type) for kf in keyframes),
+    }
+
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """One shard: its file name (relative to the dataset root), scenes [start, stop),
+    sha256 hex digest, size in bytes and `COUNT_KEYS` counts."""
+
+    index: int
+    file: str
+    scenes: tuple[int, int]
+    sha256: str
+    bytes: int
+    counts: dict[str, int]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "index": self.index,
+            "file": self.file,
+            "scenes": list(self.scenes),
+            "sha256": self.sha256,
+            "bytes": self.bytes,
+            "counts": dict(self.counts),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ShardRecord:
+        try:
+            return cls(
+                index=int(d["index"]),
+                file=str(d["file"]),
+                scenes=(int(d["scenes"][0]), int(d["scenes"][1])),
+                sha256=str(d["sha256"]),
+                bytes=int(d["bytes"]),
+                counts={k: int(d["counts"][k]) for k in COUNT_KEYS},
+            )
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise DataError(f"malformed shard record {d!r}: {exc}") from None
+
+
+def fingerprint(config: dict[str, Any], root_seed: int) -> dict[str, Any]:
+    """What makes two datasets the same: equal fingerprints give byte-identical shards."""
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "simbench_version": __version__,
+        "root_seed": root_seed,
+        "config": config,
+    }
+
+
+def fingerprint_difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
+    """The first differing fingerprint key (versions and seed before the config), or None."""
+    for key in ("schema_version", "simbench_version", "root_seed", "config"):
+        diff = first_difference(old.get(key), new.get(key), key)
+        if diff is not None:
+            return diff
+    return None
+
+
+def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    """The dotted key of the first difference between two JSON values, or None if equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            sub = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a or key not in b:
+                return sub
+            diff = first_difference(a[key], b[key], sub)
+            if diff is not None:
+                return diff
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            diff = first_difference(x, y, f"{prefix}[{i}]")
+            if diff is not None:
+                return diff
+        return None
+    return None if a == b else (prefix or "<root>")
+
+
+def build_manifest(
+    config: dict[str, Any], root_seed: int, shards: Sequence[ShardRecord]
+) -> dict[str, Any]:
+    totals = {k: sum(s.counts[k] for s in shards) for k in COUNT_KEYS}
+    totals["shards"] = len(shards)
+    return {
+        **fingerprint(config, root_seed),
+        "totals": totals,
+        "shards": [s.to_json() for s in sorted(shards, key=lambda s: s.index)],
+    }
+
+
+def write_manifest(root: Path, manifest: dict[str, Any]) -> None:
+    atomic_write_json(root / MANIFEST_NAME, manifest)
+    (root / MANIFEST_NAME).chmod(0o644)  # atomic_write_json's temp file is 0600
+
+
+def read_json(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"no {what} at {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"cannot read {what} {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{what} {path} is not a JSON object")
+    return data
+
+
+def load_manifest(root: str | Path) -> dict[str, Any]:
+    """Read and check `root/manifest.json`; raises `DataError` if missing or incompatible."""
+    path = Path(root) / MANIFEST_NAME
+    if not Path(root).is_dir():
+        raise DataError(f"dataset directory not found: {root}")
+    if not path.is_file():
+        raise DataError(f"{root} is not a complete simbench dataset (no {MANIFEST_NAME})")
+    manifest = read_json(path, "manifest")
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DataError(
+            f"dataset {root} has schema version {version}; this simbench reads {SCHEMA_VERSION}"
+        )
+    for key in ("config", "root_seed", "shards", "totals"):
+        if key not in manifest:
+            raise DataError(f"manifest {path} lacks {key!r}")
+    return manifest
+
+
+def shard_records(manifest: dict[str, Any]) -> list[ShardRecord]:
+    return [ShardRecord.from_json(d) for d in manifest["shards"]]
