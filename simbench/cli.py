@@ -41,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
+            if exc.name and (name == exc.name or name.startswith(exc.name + ".")):
+                continue  # that area is not part of this install
             raise
         add = getattr(module, "add_commands", None)
         if add is not None:  # an area may exist before it has commands
