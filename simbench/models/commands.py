@@ -1,0 +1,188 @@
+"""`simbench train|eval|export|plot mapper`: train, evaluate, export and plot the mapper.
+
+The verbs are command groups shared by the models (`command_group` creates a group or returns
+the existing one, so `simbench.models.predictor.commands` adds ``train predictor`` beside
+``train mapper``).
+If another area already owns a flat ``plot`` command, the mapper figure is
+``simbench plot-mapper`` instead of ``simbench plot mapper``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from simbench.cli_args import add_seed, output_path
+from simbench.errors import ConfigError, InputFileError
+
+_GROUP_ATTR = "_simbench_group"
+
+
+def command_group(sub: argparse._SubParsersAction, name: str, help: str):
+    """The subparsers action of the top-level command group `name`, created on first use.
+
+    Returns None when `name` is already a flat (non-group) command of another area.
+    """
+    existing = sub.choices.get(name)
+    if existing is not None:
+        return getattr(existing, _GROUP_ATTR, None)
+    parser = sub.add_parser(name, help=help)
+    group = parser.add_subparsers(dest=f"{name}_command", required=True)
+    setattr(parser, _GROUP_ATTR, group)
+    return group
+
+
+def _split_list(text: str | None, what: str) -> list[str]:
+    items = [t.strip() for t in (text or "").split(",") if t.strip()]
+    if text is not None and not items:
+        raise ConfigError(f"{what} must be a comma-separated list, got {text!r}")
+    return items
+
+
+def _mix(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(w) for w in _split_list(text, "--mix")]
+    except ValueError:
+        raise ConfigError(f"--mix must be comma-separated numbers, got {text!r}") from None
+
+
+def _dataset(path: str):
+    from simbench.data.reader import open_dataset
+
+    if not Path(path).is_dir():
+        raise InputFileError(f"dataset directory not found: {path}")
+    return open_dataset(path)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from simbench.models.mapper.config import load_mapper_config
+    from simbench.train.mapper import train_mapper
+
+    config = load_mapper_config(args.config)
+    summary = train_mapper(
+        config,
+        _split_list(args.data, "--data"),
+        args.out,
+        mix=_mix(args.mix),
+        epochs=args.epochs,
+        seed=args.seed,
+        resume=args.resume,
+        device=args.device,
+        progress=not args.quiet,
+    )
+    print(json.dumps(summary, indent=2, sort_keys=True))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from simbench.models.mapper.evaluate import evaluate_mapper
+    from simbench.train.mapper import load_mapper_run
+
+    model, config, _ = load_mapper_run(args.run, args.device)
+    dataset = _dataset(args.data)
+    report = evaluate_mapper(
+        model, config, dataset, args.batch_size, args.samples, args.seed, args.device
+    )
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+        return 0
+    print(f"head {report['head']}: mAP {report['mAP']:.4f} over {report['num_frames']} frames")
+    for name, per_thr in report["AP"].items():
+        cells = " ".join(f"{t}:{'-' if v is None else f'{v:.3f}'}" for t, v in per_thr.items())
+        print(f"  AP {name:13s} {cells}")
+    for key in ("nll", "nll_observed", "oracle_nll", "kl_to_truth", "energy_score"):
+        value = report[key]
+        print(f"  {key:13s} {'-' if value is None else f'{value:.4f}'}")
+    if report["coverage"] is not None:
+        cov = " ".join(f"{k}%:{v:.3f}" for k, v in report["coverage"].items())
+        print(f"  coverage      {cov}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from simbench.models.mapper.export import export_predictions
+    from simbench.train.mapper import load_mapper_run
+
+    model, _, meta = load_mapper_run(args.run, args.device)
+    dataset = _dataset(args.data)
+    info = {"run": str(args.run), "step": meta.get("step"), "sha256": meta.get("sha256")}
+    manifest = export_predictions(model, dataset, args.out, info, args.batch_size, args.device)
+    print(
+        f"wrote {manifest['totals']['keyframes']} keyframes in {manifest['totals']['shards']} "
+        f"shard(s) to {args.out}"
+    )
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from simbench.models.mapper.plot import plot_predictions
+    from simbench.train.mapper import load_mapper_run
+
+    dataset = _dataset(args.data)
+    if not 0 <= args.frame < len(dataset):
+        raise ConfigError(f"--frame {args.frame} is out of range; the dataset has {len(dataset)}")
+    runs = [(Path(r).name, load_mapper_run(r)[0]) for r in args.runs]
+    out = output_path(args.out)
+    plot_predictions(runs, dataset[args.frame], out, args.samples, args.threshold, args.seed)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    train = command_group(sub, "train", "train models")
+    if train is not None:
+        p = train.add_parser("mapper", help="train a mapper on one or more datasets")
+        p.add_argument("--config", required=True, help="mapper TOML, e.g. models/mapper-lrpd.toml")
+        p.add_argument("--data", required=True, help="dataset directories DIR[,DIR2...]")
+        p.add_argument("--mix", help="sampling weights W1,W2,... one per --data directory")
+        p.add_argument("--out", required=True, help="run directory")
+        p.add_argument("--epochs", type=int, help="override train.epochs")
+        p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+        p.add_argument("--device", default="cpu", help="torch device (default %(default)s)")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_seed(p)
+        p.set_defaults(func=_train)
+
+    evaluate = command_group(sub, "eval", "evaluate models")
+    if evaluate is not None:
+        p = evaluate.add_parser("mapper", help="mAP and calibration of a trained mapper")
+        p.add_argument("run", help="run directory of `simbench train mapper`")
+        p.add_argument("--data", required=True, help="dataset directory")
+        p.add_argument("--json", action="store_true", help="print the full report as JSON")
+        p.add_argument("--batch-size", type=int, default=8)
+        p.add_argument("--samples", type=int, default=32, help="draws for the energy score")
+        p.add_argument("--device", default="cpu")
+        add_seed(p)
+        p.set_defaults(func=_eval)
+
+    export = command_group(sub, "export", "export model outputs")
+    if export is not None:
+        p = export.add_parser("mapper", help="frozen mapper predictions for the predictor")
+        p.add_argument("run", help="run directory of `simbench train mapper`")
+        p.add_argument("--data", required=True, help="dataset directory")
+        p.add_argument("--out", required=True, help="new prediction directory")
+        p.add_argument("--batch-size", type=int, default=8)
+        p.add_argument("--device", default="cpu")
+        p.set_defaults(func=_export)
+
+    plot = command_group(sub, "plot", "plot model outputs")
+    parser = (
+        plot.add_parser("mapper", help="mapper predictions with samples, runs side by side")
+        if plot is not None
+        else sub.add_parser("plot-mapper", help="mapper predictions with samples, side by side")
+    )
+    parser.add_argument("runs", nargs="+", help="one or more run directories")
+    parser.add_argument("--data", required=True, help="dataset directory")
+    parser.add_argument("--frame", type=int, default=0, help="keyframe index (default 0)")
+    parser.add_argument("--out", required=True, help="output PNG")
+    parser.add_argument("--samples", type=int, default=20, help="sampled polylines per element")
+    parser.add_argument("--threshold", type=float, default=0.3, help="score threshold")
+    add_seed(parser)
+    parser.set_defaults(func=_plot)
+
+
+__all__ = ["add_commands", "command_group"]

@@ -1,0 +1,188 @@
+"""Mapper configuration: model architecture, losses and training, loaded from TOML.
+
+A config file has the tables ``[model]`` (with ``[model.bev]``), ``[loss]`` and ``[train]``;
+every key is optional and unknown keys are errors that name the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from simbench.config import check_range, from_dict, load_toml
+from simbench.errors import ConfigError
+from simbench.roads.patch import BevRange
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture.
+
+    head: uncertainty head name from `simbench.uncertainty.HEADS` (det, iid-laplace, iid-gauss,
+        blockdiag, lrpd, full).
+    num_points: N points per polyline (the head's dimension is 2N).
+    rank: R, columns of the low-rank factor (lrpd; others ignore it).
+    num_queries: instance queries (the most elements one frame can predict).
+    in_channels / raster_height / raster_width: the BEV raster (C, H along x, W along y).
+    encoder_channels: output channels of the stride-2 stages (3 stages give 1/8 resolution).
+    d_model / num_heads / num_layers / dim_feedforward / dropout: the transformer decoder.
+    norm: "group" or "batch" normalisation in the encoder.
+    bev: the metric range the raster covers; point means are produced in it.
+    """
+
+    head: str = "lrpd"
+    num_points: int = 20
+    rank: int = 4
+    num_classes: int = 4
+    num_queries: int = 50
+    in_channels: int = 5
+    raster_height: int = 200
+    raster_width: int = 100
+    encoder_channels: tuple[int, ...] = (32, 48, 64)
+    d_model: int = 64
+    num_heads: int = 4
+    num_layers: int = 2
+    dim_feedforward: int = 128
+    dropout: float = 0.0
+    norm: Literal["group", "batch"] = "group"
+    bev: BevRange = field(default_factory=BevRange)
+
+    def __post_init__(self) -> None:
+        check_range("model.num_points", self.num_points, 2, 200)
+        check_range("model.rank", self.rank, 0, 256)
+        check_range("model.num_classes", self.num_classes, 1, 64)
+        check_range("model.num_queries", self.num_queries, 1, 1000)
+        check_range("model.in_channels", self.in_channels, 1, 64)
+        check_range("model.raster_height", self.raster_height, 8, 4096)
+        check_range("model.raster_width", self.raster_width, 8, 4096)
+        if not self.encoder_channels:
+            raise ConfigError("model.encoder_channels must list at least one stage")
+        for i, c in enumerate(self.encoder_channels):
+            check_range(f"model.encoder_channels[{i}]", c, 1, 4096)
+        check_range("model.d_model", self.d_model, 8, 4096)
+        check_range("model.num_heads", self.num_heads, 1, 64)
+        if self.d_model % self.num_heads:
+            raise ConfigError(
+                f"model.d_model = {self.d_model} must be divisible by model.num_heads = "
+                f"{self.num_heads}"
+            )
+        if self.d_model % 4:
+            raise ConfigError(f"model.d_model = {self.d_model} must be a multiple of 4")
+        check_range("model.num_layers", self.num_layers, 1, 32)
+        check_range("model.dim_feedforward", self.dim_feedforward, 1, 65536)
+        check_range("model.dropout", self.dropout, 0.0, 1.0, hi_open=True)
+        # Resolve the head name now so a typo fails at load time, naming the known heads.
+        from simbench.models.mapper.heads import head_class
+
+        head_class(self.head)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Matching costs and loss weights (MapTR's defaults where they apply).
+
+    focal_alpha / focal_gamma: sigmoid focal loss over classes (no-object = all zeros).
+    cost_class / cost_points: Hungarian matching cost weights (points: mean L1 per point in
+        coordinates normalised by the BEV range, minimised over equivalent orderings).
+    class_weight: focal loss weight.
+    nll_weight: weight of the head's NLL per coordinate (probabilistic heads).
+    points_weight: weight of MapTR's L1 point loss on normalised coordinates: det's regression
+        loss, and for the probabilistic heads the anchor of the mean (0 for pure NLL).
+    direction_weight: MapTR's direction loss (1 - cosine between consecutive-point directions).
+    """
+
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    cost_class: float = 2.0
+    cost_points: float = 5.0
+    class_weight: float = 2.0
+    nll_weight: float = 1.0
+    points_weight: float = 5.0
+    direction_weight: float = 0.005
+
+    def __post_init__(self) -> None:
+        check_range("loss.focal_alpha", self.focal_alpha, 0.0, 1.0)
+        check_range("loss.focal_gamma", self.focal_gamma, 0.0, 10.0)
+        for name in (
+            "cost_class",
+            "cost_points",
+            "class_weight",
+            "nll_weight",
+            "points_weight",
+            "direction_weight",
+        ):
+            check_range(f"loss.{name}", getattr(self, name), 0.0, 1e4)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation.
+
+    epochs: passes of `frames_per_epoch` sampled frames (0 = the sum of the dataset sizes).
+    batch_size: frames per step. lr / weight_decay: AdamW. warmup_steps: linear LR warm-up,
+    then cosine decay to `min_lr_ratio * lr` at the last step. grad_clip: max gradient L2 norm.
+    kappa_warmup_epochs: epochs with kappa = 0 (diagonal only), then a linear ramp to 1 over
+    kappa_ramp_epochs. checkpoint_every: steps between checkpoints (0 = at epoch ends only);
+    keep_checkpoints: how many recent checkpoints to keep. num_threads: torch intra-op threads
+    (0 = leave torch's default).
+    """
+
+    epochs: int = 30
+    frames_per_epoch: int = 0
+    batch_size: int = 8
+    lr: float = 6e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.01
+    grad_clip: float = 35.0
+    kappa_warmup_epochs: float = 5.0
+    kappa_ramp_epochs: float = 5.0
+    checkpoint_every: int = 0
+    keep_checkpoints: int = 2
+    num_workers: int = 0
+    num_threads: int = 0
+
+    def __post_init__(self) -> None:
+        check_range("train.epochs", self.epochs, 1, 100_000)
+        check_range("train.frames_per_epoch", self.frames_per_epoch, 0, 100_000_000)
+        check_range("train.batch_size", self.batch_size, 1, 65536)
+        check_range("train.lr", self.lr, 0.0, 1.0, lo_open=True)
+        check_range("train.weight_decay", self.weight_decay, 0.0, 10.0)
+        check_range("train.warmup_steps", self.warmup_steps, 0, 10_000_000)
+        check_range("train.min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+        check_range("train.grad_clip", self.grad_clip, 0.0, 1e6, lo_open=True)
+        check_range("train.kappa_warmup_epochs", self.kappa_warmup_epochs, 0.0, 1e5)
+        check_range("train.kappa_ramp_epochs", self.kappa_ramp_epochs, 0.0, 1e5)
+        check_range("train.checkpoint_every", self.checkpoint_every, 0, 100_000_000)
+        check_range("train.keep_checkpoints", self.keep_checkpoints, 1, 1000)
+        check_range("train.num_workers", self.num_workers, 0, 256)
+        check_range("train.num_threads", self.num_threads, 0, 1024)
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """The whole mapper config: ``[model]``, ``[loss]``, ``[train]``."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def mapper_config_from_dict(data: dict[str, Any]) -> MapperConfig:
+    return from_dict(MapperConfig, data)
+
+
+def load_mapper_config(path: str | Path) -> MapperConfig:
+    """Load and validate a mapper TOML config (e.g. ``models/mapper-lrpd.toml``)."""
+    return mapper_config_from_dict(load_toml(path))
+
+
+__all__ = [
+    "LossConfig",
+    "MapperConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "load_mapper_config",
+    "mapper_config_from_dict",
+]

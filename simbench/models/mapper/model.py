@@ -1,0 +1,319 @@
+"""MapTR-style set-prediction mapper: BEV raster -> polylines with class scores and uncertainty.
+
+Architecture:
+
+- **Encoder**: stride-2 conv stages (conv-norm-ReLU, then a residual conv-norm-ReLU), three
+  stages for a 1/8 feature map and a 1x1 projection to `d_model`.
+- **Hierarchical queries** (MapTR): query_ij = inst_i + pt_j for instance i and point j, both
+  a content and a positional part; every point query carries a reference point in the BEV.
+- **Decoder** (MapTRv2's decoupled self-attention, MapTR's deformable cross-attention at one
+  scale): per layer, self-attention across instances (per point index), self-attention
+  across the points of an instance, cross-attention that samples the BEV feature map around
+  each point query's reference point (`PointSamplingAttention`), an FFN. Queries carry the
+  2-D sine embedding of their reference point's normalised BEV position as their position
+  (DAB-DETR); each layer refines the
+  reference points (inverse-sigmoid offsets, detached between layers as in Deformable DETR).
+- **Heads**: class logits (sigmoid focal, no-object = all classes off) on the instance's pooled
+  point features; point means = the final reference points mapped to metres; the uncertainty
+  head's raw parameters from the instance's point features (each point contributes through a
+  small per-point projection, so per-point scales and low-rank factors can both be local).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from simbench.errors import DataError
+from simbench.models.mapper.config import ModelConfig
+from simbench.models.mapper.heads import distribution, num_extra
+
+_UNC_POINT_CHANNELS = 8  # per-point channels fed to the uncertainty head
+
+
+@dataclass
+class MapperOutput:
+    """One decoder layer's predictions for a batch.
+
+    logits: (B, Q, C) class logits (sigmoid, no softmax).
+    points_norm: (B, Q, N, 2) point means normalised to [0, 1] over the BEV range (x, y).
+    points: (B, Q, N, 2) point means, metres, ego frame.
+    extra: (B, Q, E) the uncertainty head's raw parameters besides the mean.
+    """
+
+    logits: torch.Tensor
+    points_norm: torch.Tensor
+    points: torch.Tensor
+    extra: torch.Tensor
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """(B, Q, 2N) flattened point means, metres."""
+        return self.points.flatten(-2)
+
+
+def sine_embed(coords: torch.Tensor, dim: int, temperature: float = 10000.0) -> torch.Tensor:
+    """Sine embedding of normalised 2-D positions: coords (..., 2) in [0, 1] -> (..., dim).
+
+    The first half of the channels encodes x, the second y (sin/cos interleaved), at the
+    wavelengths of DETR's positional encoding, scaled by 2*pi.
+    """
+    half = dim // 2
+    i = torch.arange(half // 2, dtype=coords.dtype, device=coords.device)
+    freq = temperature ** (2 * i / half)
+    angles = coords[..., :, None] * (2 * math.pi) / freq  # (..., 2, half/2)
+    emb = torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (..., 2, half)
+    return emb.flatten(-2)
+
+
+def _norm(kind: str, channels: int) -> nn.Module:
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    return nn.GroupNorm(math.gcd(8, channels), channels)
+
+
+class _Stage(nn.Module):
+    """Stride-2 conv-norm-ReLU, then a residual conv-norm-ReLU."""
+
+    def __init__(self, c_in: int, c_out: int, norm: str) -> None:
+        super().__init__()
+        self.down = nn.Sequential(
+            nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False),
+            _norm(norm, c_out),
+            nn.ReLU(inplace=True),
+        )
+        self.conv = nn.Sequential(
+            nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), _norm(norm, c_out)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.down(x)
+        return torch.relu(x + self.conv(x))
+
+
+class BevEncoder(nn.Module):
+    """raster (B, C_in, H, W) -> feature map (B, d_model, H/2^S, W/2^S).
+
+    The map carries no positional encoding: the decoder samples it at known positions, and
+    adding one would let the sampled values say where they are instead of what is there.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        chans = (cfg.in_channels, *cfg.encoder_channels)
+        self.stages = nn.Sequential(*(_Stage(a, b, cfg.norm) for a, b in itertools.pairwise(chans)))
+        self.proj = nn.Conv2d(chans[-1], cfg.d_model, 1)
+        self.d_model = cfg.d_model
+
+    def forward(self, raster: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.stages(raster))
+
+
+class PointSamplingAttention(nn.Module):
+    """Single-scale deformable attention (Deformable DETR, as in MapTR's decoder).
+
+    Each query reads the BEV feature map at `samples` points per head around its reference
+    point, at offsets and with softmax weights predicted from the query, by bilinear
+    interpolation (`grid_sample`). Cost O(queries · heads · samples), independent of the
+    map size, and every query sees the evidence under its own reference point.
+    """
+
+    def __init__(self, d: int, heads: int, samples: int = 4) -> None:
+        super().__init__()
+        self.heads, self.samples = heads, samples
+        self.offsets = nn.Linear(d, heads * samples * 2)
+        self.weights = nn.Linear(d, heads * samples)
+        self.value = nn.Conv2d(d, d, 1)
+        self.out = nn.Linear(d, d)
+        # Start with each head sampling a ray of 1..samples cells from the reference, heads in
+        # different directions (Deformable DETR's initialisation).
+        nn.init.zeros_(self.offsets.weight)
+        angle = torch.arange(heads) * (2 * math.pi / heads)
+        ring = (
+            torch.stack([angle.cos(), angle.sin()], -1)[:, None]
+            * torch.arange(1, samples + 1)[None, :, None].float()
+        )
+        with torch.no_grad():
+            self.offsets.bias.copy_(ring.flatten())
+        nn.init.zeros_(self.weights.weight)
+        nn.init.zeros_(self.weights.bias)
+
+    def forward(self, query: torch.Tensor, ref: torch.Tensor, fmap: torch.Tensor) -> torch.Tensor:
+        """query (B, L, d); ref (B, L, 2) normalised (x, y) in [0, 1]; fmap (B, d, H, W)."""
+        b, n_q, d = query.shape
+        h, s = self.heads, self.samples
+        _, _, fh, fw = fmap.shape
+        value = self.value(fmap).reshape(b * h, d // h, fh, fw)
+        # Offsets are in feature cells; grid_sample wants (col, row) in [-1, 1]: column 0 is
+        # y = y_max and row 0 is x = x_max, so both axes are flipped.
+        off = self.offsets(query).reshape(b, n_q, h, s, 2)
+        scale = torch.tensor([2.0 / fh, 2.0 / fw], dtype=query.dtype, device=query.device)
+        centre = 1 - 2 * ref  # (B, L, 2): (row, col) in [-1, 1]
+        loc = centre[:, :, None, None] + off * scale  # (B, L, h, s, 2) as (row, col)
+        grid = loc.flip(-1).permute(0, 2, 1, 3, 4).reshape(b * h, n_q, s, 2)
+        sampled = F.grid_sample(
+            value, grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
+        attn = self.weights(query).reshape(b, n_q, h, s).softmax(-1)
+        attn = attn.permute(0, 2, 1, 3).reshape(b * h, 1, n_q, s)
+        mixed = (sampled * attn).sum(-1)  # (B*h, d/h, L)
+        return self.out(mixed.reshape(b, d, n_q).transpose(1, 2))
+
+
+class DecoderLayer(nn.Module):
+    """Decoupled self-attention (instances, then points) + point-sampling cross-attention + FFN,
+    post-norm."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float) -> None:
+        super().__init__()
+        self.inst_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
+        self.pt_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = PointSamplingAttention(d, heads)
+        self.ffn = nn.Sequential(
+            nn.Linear(d, ff), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ff, d)
+        )
+        self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(4))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, pos: torch.Tensor, ref: torch.Tensor, fmap: torch.Tensor
+    ) -> torch.Tensor:
+        """x, pos: (B, Q, N, d); ref: (B, Q, N, 2) normalised; fmap: (B, d, H', W').
+
+        Returns (B, Q, N, d).
+        """
+        b, q, n, d = x.shape
+        # Across instances, one attention per point index.
+        xi = x.transpose(1, 2).reshape(b * n, q, d)
+        pi = pos.transpose(1, 2).reshape(b * n, q, d)
+        h = self.inst_attn(xi + pi, xi + pi, xi, need_weights=False)[0]
+        xi = self.norms[0](xi + self.drop(h))
+        x = xi.reshape(b, n, q, d).transpose(1, 2)
+        # Across the points of one instance.
+        xp = x.reshape(b * q, n, d)
+        pp = pos.reshape(b * q, n, d)
+        h = self.pt_attn(xp + pp, xp + pp, xp, need_weights=False)[0]
+        xp = self.norms[1](xp + self.drop(h))
+        # Every point query reads the BEV features around its reference point.
+        xc = xp.reshape(b, q * n, d)
+        pc = pos.reshape(b, q * n, d)
+        h = self.cross_attn(xc + pc, ref.reshape(b, q * n, 2), fmap)
+        xc = self.norms[2](xc + self.drop(h))
+        xc = self.norms[3](xc + self.drop(self.ffn(xc)))
+        return xc.reshape(b, q, n, d)
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(d_in, d_hidden), nn.ReLU(inplace=True), nn.Linear(d_hidden, d_out)
+    )
+
+
+def _inverse_sigmoid(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    x = x.clamp(eps, 1 - eps)
+    return torch.log(x / (1 - x))
+
+
+class Mapper(nn.Module):
+    """BEV raster -> per-query class logits, point means and uncertainty parameters.
+
+    forward(raster (B, C_in, H, W) float in [0, 1]) -> list of `MapperOutput`, one per decoder
+    layer (the last is the prediction; earlier ones feed auxiliary losses).
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d, n, q = cfg.d_model, cfg.num_points, cfg.num_queries
+        self.encoder = BevEncoder(cfg)
+        self.inst_content = nn.Parameter(torch.randn(q, d) * 0.02)
+        self.pt_content = nn.Parameter(torch.randn(n, d) * 0.02)
+        # Initial reference points: instances spread over the BEV, points along a short segment.
+        self.inst_ref = nn.Parameter(torch.rand(q, 2) * 1.6 - 0.8)
+        self.pt_ref = nn.Parameter(torch.linspace(-0.3, 0.3, n)[:, None].repeat(1, 2))
+        self.query_pos = _mlp(d, d, d)
+        self.layers = nn.ModuleList(
+            DecoderLayer(d, cfg.num_heads, cfg.dim_feedforward, cfg.dropout)
+            for _ in range(cfg.num_layers)
+        )
+        self.ref_update = nn.ModuleList(_mlp(d, d, 2) for _ in range(cfg.num_layers))
+        for mlp in self.ref_update:
+            nn.init.zeros_(mlp[-1].weight)
+            nn.init.zeros_(mlp[-1].bias)
+        self.cls_head = nn.Linear(d, cfg.num_classes)
+        nn.init.constant_(self.cls_head.bias, -math.log((1 - 0.01) / 0.01))  # focal prior
+        self.n_extra = num_extra(cfg.head, n, cfg.rank)
+        if self.n_extra > 0:
+            self.unc_point = nn.Linear(d, _UNC_POINT_CHANNELS)
+            self.unc_head = _mlp(n * _UNC_POINT_CHANNELS + d, d, self.n_extra)
+            # Start near zero raw parameters (unit scales, no low-rank part).
+            nn.init.normal_(self.unc_head[-1].weight, std=1e-3)
+            nn.init.zeros_(self.unc_head[-1].bias)
+        lo = torch.tensor([cfg.bev.x_min, cfg.bev.y_min])
+        size = torch.tensor(cfg.bev.size)
+        self.register_buffer("bev_lo", lo, persistent=False)
+        self.register_buffer("bev_size", size, persistent=False)
+
+    def to_metres(self, points_norm: torch.Tensor) -> torch.Tensor:
+        """Normalised (..., 2) in [0, 1] -> metres in the ego frame."""
+        return self.bev_lo.to(points_norm.device) + points_norm * self.bev_size.to(
+            points_norm.device
+        )
+
+    def to_normalised(self, points: torch.Tensor) -> torch.Tensor:
+        """Metres (..., 2) -> coordinates normalised by the BEV range."""
+        return (points - self.bev_lo.to(points.device)) / self.bev_size.to(points.device)
+
+    def forward(self, raster: torch.Tensor) -> list[MapperOutput]:
+        if raster.ndim != 4 or raster.shape[1] != self.cfg.in_channels:
+            raise DataError(
+                f"mapper expects rasters (B, {self.cfg.in_channels}, H, W), got "
+                f"{tuple(raster.shape)}"
+            )
+        b = raster.shape[0]
+        fmap = self.encoder(raster)
+        x = (self.inst_content[:, None] + self.pt_content[None]).expand(b, -1, -1, -1)
+        ref_logit = self.inst_ref[:, None] + self.pt_ref[None]  # (Q, N, 2), inverse-sigmoid space
+        ref = torch.sigmoid(ref_logit).expand(b, -1, -1, -1)
+        outputs = []
+        for layer, update in zip(self.layers, self.ref_update):
+            pos = self.query_pos(sine_embed(ref, self.cfg.d_model))
+            x = layer(x, pos, ref, fmap)
+            new_ref = torch.sigmoid(_inverse_sigmoid(ref) + update(x))
+            outputs.append(self._heads(x, new_ref))
+            ref = new_ref.detach()
+        return outputs
+
+    def _heads(self, x: torch.Tensor, points_norm: torch.Tensor) -> MapperOutput:
+        pooled = x.mean(dim=2)
+        logits = self.cls_head(pooled)
+        if self.n_extra > 0:
+            per_point = self.unc_point(x).flatten(2)
+            extra = self.unc_head(torch.cat([per_point, pooled], dim=-1))
+        else:
+            extra = x.new_zeros(*x.shape[:2], 0)
+        return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra)
+
+    def distribution(self, out: MapperOutput, kappa: float = 1.0):
+        """The uncertainty head's distribution over each query's flattened polyline (2N)."""
+        return distribution(self.cfg.head, out.mean, out.extra, self.cfg.rank, kappa)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+__all__ = [
+    "BevEncoder",
+    "DecoderLayer",
+    "Mapper",
+    "MapperOutput",
+    "PointSamplingAttention",
+    "count_parameters",
+    "sine_embed",
+]

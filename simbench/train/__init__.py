@@ -1,0 +1,2 @@
+"""Training loops (`mapper`, `predictor`) with their checkpoints (`checkpoint`) and run logs
+(`logging`)."""
