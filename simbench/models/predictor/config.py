@@ -16,31 +16,36 @@ class PredictorConfig:
     """HiVT-style predictor.
 
     embed_dim: D, width of every embedding (HiVT-64 uses 64).
-    num_heads: attention heads. temporal_layers / global_layers: transformer depths.
+    num_heads: attention heads. temporal_layers / global_layers: transformer depths (HiVT-64
+        has 4 / 3; 3 temporal layers keep a 30-agent forward under 20 ms on one CPU core).
     num_modes: K mixture components. history_steps / future_steps: 10 Hz steps (20 / 30:
         the current state plus 2 s of history, 3 s of future).
     local_radius: metres; agents and map points farther than this from an agent are masked
         out of its local attention.
-    map_rank: R, rank of the map low-rank factors carried per point (features 4 + 2R).
+    map_rank: R, rank of the map low-rank factors carried per point (features 5 + 2R); an
+        LRPD mapper's export must have exactly this rank (6, the default mapper's).
     map_uncertainty: which map uncertainty enters the point features: "none" (means only),
         "diag" (σ²x, σ²y), "full2x2" (plus the x–y covariance), "lowrank" (plus l_x, l_y).
     confidence: how the element's class confidence enters: FiLM, concatenation, or not.
     map_embed_dim: D_e, width of the map point embedding (128 in the paper).
+    max_agents: agents per scene given to the model — the ego and its nearest neighbours
+        with a valid current state (agent–agent attention costs O(A² T)).
     """
 
     embed_dim: int = 64
     num_heads: int = 8
-    temporal_layers: int = 4
+    temporal_layers: int = 3
     global_layers: int = 3
     num_modes: int = 6
     history_steps: int = 20
     future_steps: int = 30
     local_radius: float = 50.0
-    map_rank: int = 8
+    map_rank: int = 6
     map_uncertainty: str = "lowrank"
     confidence: str = "film"
     map_embed_dim: int = 128
     dropout: float = 0.1
+    max_agents: int = 32
 
     def __post_init__(self) -> None:
         check_range("predictor.embed_dim", self.embed_dim, 8, 1024)
@@ -61,6 +66,7 @@ class PredictorConfig:
         check_choice("predictor.confidence", self.confidence, CONFIDENCE_MODES)
         check_range("predictor.map_embed_dim", self.map_embed_dim, 8, 1024)
         check_range("predictor.dropout", self.dropout, 0.0, 0.9)
+        check_range("predictor.max_agents", self.max_agents, 1, 1024)
 
     @property
     def point_feature_dim(self) -> int:

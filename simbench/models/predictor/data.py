@@ -1,0 +1,347 @@
+"""Predictor inputs from a dataset and a map: the ground truth, or a mapper's frozen export.
+
+A mapper export (``simbench export mapper``) stores per keyframe and query the class scores,
+the point means and the head's raw parameters. `PredictionStore` rebuilds each head's
+distribution from those and turns it into a `MapEstimate`: per point the exact 2 × 2 marginal
+covariance, and for LRPD the rows of √κ·L, so the predictor sees exactly what the mapper
+predicted — whichever head made it.
+
+Bad input is an error, never a silent wrong result: an export made from another dataset,
+with another N than the dataset, or with another rank R than a low-rank predictor expects
+raises `DataError`. Keyframes that cannot be forecast — no agent at all, or none with a valid
+current state (an empty scene) — are skipped and counted in `PredictorDataset.skipped`;
+agents without a valid current state are left out of a keyframe; an ego without one is kept
+out of the ego metrics (`agent_mask` false) while the other agents are still used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from simbench.data.keyframe import Keyframe
+from simbench.data.manifest import MANIFEST_NAME
+from simbench.data.reader import Dataset, open_dataset
+from simbench.errors import DataError, InputFileError, SimbenchError
+from simbench.io import load_npz
+from simbench.models.predictor.inputs import PredictorInput
+from simbench.uncertainty import HEADS
+
+GROUND_TRUTH = "gt"
+SKIP_REASONS = ("no_agents", "no_current_state")
+
+
+@dataclass(frozen=True, eq=False)
+class MapEstimate:
+    """A map given to the predictor, in one keyframe's ego frame.
+
+    classes: (E,) int64; scores: (E,) float32, confidence in [0, 1];
+    mean: (E, N, 2) float32, metres; point_cov: (E, N, 2, 2) float32, m², per-point marginals;
+    lowrank: (E, N, 2, R') float32, metres, rows of √κ·L (R' = 0 for heads without a factor).
+    """
+
+    classes: np.ndarray
+    scores: np.ndarray
+    mean: np.ndarray
+    point_cov: np.ndarray
+    lowrank: np.ndarray
+
+    @classmethod
+    def ground_truth(cls, classes: np.ndarray, points: np.ndarray) -> MapEstimate:
+        """The GT map: certain (zero covariance), confidence 1. points: (E, N, 2) metres."""
+        e, n = points.shape[:2]
+        return cls(
+            classes=np.asarray(classes, np.int64),
+            scores=np.ones(e, np.float32),
+            mean=np.asarray(points, np.float32),
+            point_cov=np.zeros((e, n, 2, 2), np.float32),
+            lowrank=np.zeros((e, n, 2, 0), np.float32),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class AgentSample:
+    """The agents of one keyframe as the predictor uses them (ego frame of the keyframe).
+
+    history: (A, H, 2) float32 metres, the current step last; history_valid: (A, H) bool;
+    heading: (A,) float32 radians, current yaw; future: (A, F, 2) float32 metres;
+    future_valid: (A, F) bool; ego_index: the ego's row; frame_id: "<scene>-<step>".
+    """
+
+    frame_id: str
+    history: np.ndarray
+    history_valid: np.ndarray
+    heading: np.ndarray
+    future: np.ndarray
+    future_valid: np.ndarray
+    ego_index: int
+
+    @classmethod
+    def from_keyframe(cls, kf: Keyframe, max_agents: int, history: int, future: int):
+        """The ego and its nearest neighbours with a valid current state (at most
+        `max_agents`), the last `history` and the first `future` steps."""
+        current = kf.agents_history_valid[:, -1]
+        dist = np.linalg.norm(kf.agents_history[:, -1, :2], axis=-1)
+        dist = np.where(current, dist, np.inf)
+        dist[kf.ego_agent_index] = -1.0  # the ego first, valid or not
+        count = int(current.sum()) + (not current[kf.ego_agent_index])
+        keep = np.sort(np.argsort(dist, kind="stable")[: min(max_agents, count)])
+        return cls(
+            frame_id=kf.frame_id,
+            history=kf.agents_history[keep, -history:, :2].astype(np.float32),
+            history_valid=kf.agents_history_valid[keep, -history:],
+            heading=kf.agents_history[keep, -1, 2].astype(np.float32),
+            future=kf.agents_future[keep, :future, :2].astype(np.float32),
+            future_valid=kf.agents_future_valid[keep, :future],
+            ego_index=int(np.flatnonzero(keep == kf.ego_agent_index)[0]),
+        )
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+class PredictionStore:
+    """Reads a mapper export directory; `get(frame_id)` gives that keyframe's `MapEstimate`.
+
+    Queries whose best class score is below `min_score` are dropped (the map a planner would
+    see); the remaining ones keep their score for the predictor's confidence input.
+    Attributes: head, num_points (N), rank (R, 0 for heads without a low-rank factor), kappa.
+    """
+
+    def __init__(self, root: str | Path, min_score: float = 0.3) -> None:
+        self.root = Path(root)
+        path = self.root / MANIFEST_NAME
+        if not path.is_file():
+            raise InputFileError(f"no mapper predictions at {self.root} (manifest.json missing)")
+        try:
+            self.manifest: dict[str, Any] = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(f"corrupted predictions manifest {path}: {exc}") from None
+        if not isinstance(self.manifest, dict) or self.manifest.get("kind") != "mapper_predictions":
+            raise DataError(f"{self.root} is not a mapper export (kind != mapper_predictions)")
+        try:
+            self.head = str(self.manifest["head"])
+            self.num_points = int(self.manifest["num_points"])
+            rank = int(self.manifest["rank"])
+            self.kappa = float(self.manifest["kappa"])
+            shards = list(self.manifest["shards"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"predictions manifest {path} lacks or garbles {exc}") from None
+        self._cls = HEADS.get(self.head)
+        # The rank that reaches the predictor: only heads with a low-rank factor have one.
+        self.rank = rank if "factor" in getattr(self._cls, "__dataclass_fields__", {}) else 0
+        self._rank_raw = rank
+        self.min_score = min_score
+        self._shards = shards
+        self._index: dict[str, tuple[int, int]] = {}
+        for pos in range(len(shards)):
+            for row, fid in enumerate(self._load(pos)["frame_id"].tolist()):
+                self._index[str(fid)] = (pos, row)
+        self._cache: dict[int, dict[str, np.ndarray]] = {}
+
+    def _load(self, pos: int) -> dict[str, np.ndarray]:
+        file = self.root / str(self._shards[pos]["file"])
+        if not file.is_file():
+            raise DataError(f"prediction shard {file} listed in the manifest is missing")
+        return load_npz(file)
+
+    def check_dataset(self, data: Dataset) -> None:
+        """Raise `DataError` unless these predictions were exported from `data`."""
+        made_from = self.manifest.get("dataset", {})
+        if made_from.get("manifest_sha256") != _sha256(data.root / MANIFEST_NAME):
+            raise DataError(
+                f"maps at {self.root} were exported from another dataset "
+                f"({made_from.get('path', '?')}), not {data.root}; export them from it with "
+                "`simbench export mapper RUN --data DIR --out OUT`"
+            )
+        if self.num_points != data.num_points:
+            raise DataError(
+                f"maps at {self.root} have N = {self.num_points} points per element but the "
+                f"dataset {data.root} has N = {data.num_points}"
+            )
+
+    def _shard(self, pos: int) -> dict[str, np.ndarray]:
+        if pos not in self._cache:
+            arrays = self._load(pos)
+            raw = torch.from_numpy(arrays["raw"]).double()
+            f, q = raw.shape[:2]
+            n = self.num_points
+            if arrays["mean"].shape[2:] != (n, 2):
+                raise DataError(
+                    f"prediction shard {self._shards[pos]['file']} in {self.root} has means of "
+                    f"shape {arrays['mean'].shape}, expected (F, Q, {n}, 2)"
+                )
+            try:
+                dist = self._cls.from_raw(raw, 2 * n, rank=self._rank_raw, kappa=self.kappa)
+            except SimbenchError as exc:  # the head's own checks: shapes, non-finite values
+                raise DataError(
+                    f"cannot rebuild {self.head} maps from {self.root}: {exc}"
+                ) from None
+            lowrank = np.zeros((f, q, n, 2, 0), np.float32)
+            factor = getattr(dist, "factor", None)
+            if factor is not None:
+                scaled = factor * float(self.kappa) ** 0.5
+                lowrank = scaled.reshape(f, q, n, 2, -1).float().numpy()
+            cov = dist.marginals().float().numpy()
+            self._cache = {pos: {**arrays, "cov": cov, "lowrank": lowrank}}  # one shard resident
+        return self._cache[pos]
+
+    def get(self, frame_id: str) -> MapEstimate:
+        try:
+            pos, row = self._index[frame_id]
+        except KeyError:
+            raise DataError(
+                f"mapper predictions at {self.root} have no keyframe {frame_id!r}; "
+                "export them from the same dataset"
+            ) from None
+        s = self._shard(pos)
+        scores = s["scores"][row]  # (Q, C)
+        best = scores.max(-1)
+        keep = best >= self.min_score
+        return MapEstimate(
+            classes=scores.argmax(-1)[keep].astype(np.int64),
+            scores=best[keep].astype(np.float32),
+            mean=s["mean"][row][keep].astype(np.float32),
+            point_cov=s["cov"][row][keep],
+            lowrank=s["lowrank"][row][keep],
+        )
+
+
+class PredictorDataset(torch.utils.data.Dataset):
+    """The forecastable keyframes of a dataset paired with a map: (AgentSample, MapEstimate).
+
+    Everything the predictor needs is read once, at construction (the rasters and observation
+    covariances of the dataset are not kept). `skipped` counts the keyframes left out, by
+    reason (see the module docstring); `num_points` is the dataset's N; `map_head` is "gt" or
+    the exporting mapper's head and `map_rank_in` the rank of its factor (0 if none).
+
+    map_rank: R of a predictor that uses low-rank features (`uses_lowrank`): an export from an
+    LRPD mapper must have exactly this rank (a factor's columns are the mapper's own basis).
+    """
+
+    def __init__(
+        self,
+        data: str | Path | Dataset,
+        maps: str | Path,
+        map_rank: int,
+        history_steps: int,
+        future_steps: int,
+        min_score: float = 0.3,
+        max_agents: int = 32,
+        uses_lowrank: bool = True,
+    ) -> None:
+        ds = data if isinstance(data, Dataset) else open_dataset(data)
+        self.root = ds.root
+        self.num_points = ds.num_points
+        store = None if str(maps) == GROUND_TRUTH else PredictionStore(maps, min_score)
+        self.map_head = GROUND_TRUTH if store is None else store.head
+        self.map_rank_in = 0 if store is None else store.rank
+        if store is not None:
+            store.check_dataset(ds)
+            if uses_lowrank and store.rank not in (0, map_rank):
+                raise DataError(
+                    f"maps at {maps} come from an {store.head} mapper of rank R = {store.rank} "
+                    f"but the predictor expects predictor.map_rank = {map_rank}"
+                )
+        self.skipped = dict.fromkeys(SKIP_REASONS, 0)
+        self.items: list[tuple[AgentSample, MapEstimate]] = []
+        for i in range(len(ds)):
+            kf = ds[i]
+            if i == 0:
+                _check_steps(ds.root, kf, history_steps, future_steps)
+            if len(kf.agents_type) == 0:
+                self.skipped["no_agents"] += 1
+                continue
+            if not kf.agents_history_valid[:, -1].any():
+                self.skipped["no_current_state"] += 1
+                continue
+            sample = AgentSample.from_keyframe(kf, max_agents, history_steps + 1, future_steps)
+            if store is None:
+                est = MapEstimate.ground_truth(kf.gt_classes, kf.gt_points)
+            else:
+                est = store.get(kf.frame_id)
+            self.items.append((sample, est))
+        ds.close()
+        if not self.items:
+            raise DataError(
+                f"dataset {ds.root} has no keyframe with an agent to forecast "
+                f"({len(ds)} keyframes, skipped: {self.skipped})"
+            )
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> tuple[AgentSample, MapEstimate]:
+        return self.items[i]
+
+
+def _check_steps(root: Path, kf: Keyframe, history_steps: int, future_steps: int) -> None:
+    h, f = kf.agents_history.shape[1], kf.agents_future.shape[1]
+    if h < history_steps + 1 or f < future_steps:
+        raise DataError(
+            f"dataset {root} has {h - 1} history and {f} future steps per agent, the predictor "
+            f"needs {history_steps} and {future_steps} (predictor.history_steps/future_steps)"
+        )
+
+
+def _pad(arrays: Sequence[np.ndarray], fill: float = 0.0) -> np.ndarray:
+    size = max(max((len(a) for a in arrays), default=0), 1)
+    out = np.full((len(arrays), size, *arrays[0].shape[1:]), fill, dtype=arrays[0].dtype)
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+    return out
+
+
+@dataclass(frozen=True)
+class PredictorBatch:
+    """A collated batch: the model input plus targets.
+
+    future: (B, A, F, 2) metres, scene frame; future_valid: (B, A, F) bool;
+    ego_index: (B,) int64 — the ego's row among the agents; frame_id: list of ids.
+    """
+
+    inputs: PredictorInput
+    future: torch.Tensor
+    future_valid: torch.Tensor
+    ego_index: torch.Tensor
+    frame_id: list[str]
+
+
+def collate_predictor(
+    items: Sequence[tuple[AgentSample, MapEstimate]], rank: int
+) -> PredictorBatch:
+    """Pad agents (A) and map elements (E) to the batch maximum; low-rank rows to `rank`."""
+    agents = [s for s, _ in items]
+    maps = [m for _, m in items]
+    hist_valid = _pad([s.history_valid for s in agents], False)
+    lowrank = [
+        np.pad(m.lowrank[..., :rank], [(0, 0)] * 3 + [(0, max(0, rank - m.lowrank.shape[-1]))])
+        for m in maps
+    ]
+    inputs = PredictorInput(
+        history=torch.from_numpy(_pad([s.history for s in agents])),
+        history_valid=torch.from_numpy(hist_valid),
+        heading=torch.from_numpy(_pad([s.heading for s in agents])),
+        agent_mask=torch.from_numpy(hist_valid[:, :, -1].copy()),
+        map_mean=torch.from_numpy(_pad([m.mean for m in maps])),
+        map_cov=torch.from_numpy(_pad([m.point_cov for m in maps])),
+        map_lowrank=torch.from_numpy(_pad(lowrank)),
+        map_score=torch.from_numpy(_pad([m.scores for m in maps])),
+        map_class=torch.from_numpy(_pad([m.classes for m in maps])),
+        map_mask=torch.from_numpy(_pad([np.ones(len(m.classes), bool) for m in maps], False)),
+    )
+    return PredictorBatch(
+        inputs=inputs,
+        future=torch.from_numpy(_pad([s.future for s in agents])),
+        future_valid=torch.from_numpy(_pad([s.future_valid for s in agents], False)),
+        ego_index=torch.tensor([s.ego_index for s in agents], dtype=torch.long),
+        frame_id=[s.frame_id for s in agents],
+    )

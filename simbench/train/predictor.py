@@ -1,0 +1,328 @@
+"""Training and evaluation of the HiVT-style predictor on frozen maps.
+
+A run directory holds ``config.json`` (the resolved config, the data and maps it was trained
+on, their N, head and rank), checkpoints ``ckpt/step-*/`` (safetensors + JSON, see
+`simbench.train.checkpoint`), ``log.csv`` and, when training finishes, ``model.safetensors``
+and ``train_summary.json``. Training resumes from the newest checkpoint; a resumed run ends
+with the same weights, byte for byte, as an uninterrupted one (the shuffling of epoch e is
+drawn from a generator seeded by (seed, e), and torch's RNG state is checkpointed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from simbench.config import check_range, from_dict, load_toml, to_dict
+from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.metrics.forecast import ForecastMetrics, constant_velocity_forecast
+from simbench.models.predictor.config import PredictorConfig
+from simbench.models.predictor.data import (
+    GROUND_TRUTH,
+    PredictorBatch,
+    PredictorDataset,
+    collate_predictor,
+)
+from simbench.models.predictor.loss import prediction_loss
+from simbench.models.predictor.model import HiVTPredictor
+from simbench.train.checkpoint import (
+    latest_checkpoint,
+    save_checkpoint,
+    tensors_from_bytes,
+    tensors_to_bytes,
+)
+from simbench.train.logging import RunLogger
+
+WHO = ("ego", "all")
+
+
+@dataclass(frozen=True)
+class PredictorTrainConfig:
+    """Optimisation settings (AdamW + cosine schedule with linear warm-up, as the paper).
+
+    min_score: mapper queries below this best-class score are dropped from the map.
+    num_threads: torch CPU threads while training (0: torch's default).
+    """
+
+    epochs: int = 20
+    batch_size: int = 16
+    lr: float = 6e-4
+    weight_decay: float = 1e-2
+    warmup_steps: int = 50
+    grad_clip: float = 5.0
+    min_score: float = 0.3
+    seed: int = 0
+    num_threads: int = 0
+
+    def __post_init__(self) -> None:
+        check_range("train.epochs", self.epochs, 1, 100_000)
+        check_range("train.batch_size", self.batch_size, 1, 4096)
+        check_range("train.lr", self.lr, 0.0, 1.0, lo_open=True)
+        check_range("train.weight_decay", self.weight_decay, 0.0, 10.0)
+        check_range("train.warmup_steps", self.warmup_steps, 0, 10**7)
+        check_range("train.grad_clip", self.grad_clip, 0.0, 1e6, lo_open=True)
+        check_range("train.min_score", self.min_score, 0.0, 1.0)
+        check_range("train.seed", self.seed, 0, 2**63 - 1)
+        check_range("train.num_threads", self.num_threads, 0, 1024)
+
+
+@dataclass(frozen=True)
+class PredictorRunConfig:
+    """A predictor config file: [model] and [train] tables."""
+
+    name: str = "predictor"
+    model: PredictorConfig = field(default_factory=PredictorConfig)
+    train: PredictorTrainConfig = field(default_factory=PredictorTrainConfig)
+
+
+def load_predictor_config(path: str | Path) -> PredictorRunConfig:
+    data = load_toml(path)
+    data.setdefault("name", Path(path).stem)
+    return from_dict(PredictorRunConfig, data)
+
+
+def predictor_dataset(
+    cfg: PredictorRunConfig, data: str | Path, maps: str | Path
+) -> PredictorDataset:
+    """`data` paired with `maps` ("gt" or an export directory) as `cfg` needs them."""
+    m = cfg.model
+    return PredictorDataset(
+        data,
+        maps,
+        m.map_rank,
+        m.history_steps,
+        m.future_steps,
+        min_score=cfg.train.min_score,
+        max_agents=m.max_agents,
+        uses_lowrank=m.map_uncertainty == "lowrank",
+    )
+
+
+def iterate_batches(
+    ds: PredictorDataset, batch_size: int, rank: int, order: torch.Tensor | None = None
+) -> Iterator[PredictorBatch]:
+    """Collated batches of `ds` in `order` (default: dataset order)."""
+    idx = range(len(ds)) if order is None else order.tolist()
+    idx = list(idx)
+    for start in range(0, len(idx), batch_size):
+        yield collate_predictor([ds[i] for i in idx[start : start + batch_size]], rank)
+
+
+def _lr_factor(step: int, total: int, warmup: int) -> float:
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+@contextmanager
+def _threads(n: int) -> Iterator[None]:
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_record(cfg: PredictorRunConfig, ds: PredictorDataset, maps: str | Path) -> dict:
+    maps_path = str(maps) if str(maps) == GROUND_TRUTH else str(Path(maps).resolve())
+    return {
+        "config": to_dict(cfg),
+        "data": str(Path(ds.root).resolve()),
+        "maps": maps_path,
+        "num_points": ds.num_points,
+        "map_head": ds.map_head,
+        "map_rank": ds.map_rank_in,
+    }
+
+
+def train_predictor(
+    cfg: PredictorRunConfig,
+    data: str | Path,
+    maps: str | Path,
+    out: str | Path,
+    progress: bool = False,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) a predictor run in `out`; returns the training summary.
+
+    on_epoch(epoch, losses) is called after each epoch's checkpoint is written.
+    """
+    out = Path(out)
+    ds = predictor_dataset(cfg, data, maps)
+    record = _run_record(cfg, ds, maps)
+    config_path = out / "config.json"
+    if config_path.exists():
+        try:
+            old = json.loads(config_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(f"run config {config_path} is corrupted: {exc}") from None
+        if old != record:
+            raise ConfigError(
+                f"run {out} was started with another config/data/maps; use a new --out"
+            )
+        summary_path = out / "train_summary.json"
+        if (out / "model.safetensors").is_file() and summary_path.is_file():
+            return json.loads(summary_path.read_text())  # already finished
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(config_path, record)
+
+    tc = cfg.train
+    with _threads(tc.num_threads), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(tc.seed)  # init and dropout use torch's global RNG, forked here
+        model = HiVTPredictor(cfg.model)
+        opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        steps_per_epoch = math.ceil(len(ds) / tc.batch_size)
+        total = steps_per_epoch * tc.epochs
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, lambda s: _lr_factor(s, total, tc.warmup_steps)
+        )
+        logger = RunLogger(out, ["epoch", "loss", "reg", "cls", "lr"])
+        start_epoch = 0
+        ckpt = latest_checkpoint(out / "ckpt")
+        if ckpt is not None:
+            model.load_state_dict(ckpt.model)
+            opt.load_state_dict(ckpt.optimizer)
+            sched.load_state_dict(ckpt.state["scheduler"])
+            torch.set_rng_state(ckpt.extra["rng/torch"])
+            start_epoch = int(ckpt.state["epoch"]) + 1
+            logger.truncate_after(ckpt.step)
+        step = start_epoch * steps_per_epoch
+        epochs: Any = range(start_epoch, tc.epochs)
+        if progress:
+            from tqdm import tqdm
+
+            epochs = tqdm(epochs, desc="train predictor", unit="epoch")
+        last: dict[str, float] = {}
+        for epoch in epochs:
+            model.train()
+            sums = {"loss": 0.0, "reg": 0.0, "cls": 0.0}
+            gen = torch.Generator().manual_seed(tc.seed * 100_003 + epoch)
+            order = torch.randperm(len(ds), generator=gen)
+            for batch in iterate_batches(ds, tc.batch_size, cfg.model.map_rank, order):
+                losses = prediction_loss(
+                    model(batch.inputs), batch.future, batch.future_valid, batch.inputs.agent_mask
+                )
+                opt.zero_grad()
+                losses["loss"].backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                opt.step()
+                sched.step()
+                step += 1
+                for k in sums:
+                    sums[k] += float(losses[k].detach())
+            last = {k: v / steps_per_epoch for k, v in sums.items()}
+            if not all(np.isfinite(v) for v in last.values()):
+                raise DataError(f"predictor training diverged at epoch {epoch}: {last}")
+            logger.log(step, {"epoch": epoch, **last, "lr": sched.get_last_lr()[0]})
+            save_checkpoint(
+                out / "ckpt",
+                step,
+                model.state_dict(),
+                opt.state_dict(),
+                {"epoch": epoch, "scheduler": sched.state_dict()},
+                extra_tensors={"rng/torch": torch.get_rng_state()},
+            )
+            if on_epoch is not None:
+                on_epoch(epoch, last)
+        logger.close()
+    atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
+    summary = {
+        "epochs": tc.epochs,
+        "steps": step,
+        "keyframes": len(ds),
+        "skipped": ds.skipped,
+        **last,
+    }
+    atomic_write_json(out / "train_summary.json", summary)
+    return summary
+
+
+def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, dict[str, Any]]:
+    """The trained model of run directory `run` (in eval mode), its config and run record."""
+    run = Path(run)
+    cfg_path, weights = run / "config.json", run / "model.safetensors"
+    if not cfg_path.is_file() or not weights.is_file():
+        raise InputFileError(f"{run} is not a finished predictor run (config/model missing)")
+    try:
+        record = json.loads(cfg_path.read_text())
+        cfg = from_dict(PredictorRunConfig, record["config"])
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        raise DataError(f"run config {cfg_path} is corrupted: {exc}") from None
+    model = HiVTPredictor(cfg.model)
+    state = tensors_from_bytes(weights.read_bytes(), str(weights))
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0]
+        raise DataError(f"predictor weights {weights} do not match its config: {first}") from None
+    return model.eval(), cfg, record
+
+
+def evaluate_predictor(
+    model: HiVTPredictor,
+    cfg: PredictorRunConfig,
+    record: dict[str, Any],
+    data: str | Path,
+    maps: str | Path,
+    batch_size: int = 32,
+) -> dict[str, Any]:
+    """minADE_K / minFDE_K / MR (2 m) for the ego and for all agents, and the same for the
+    constant-velocity baseline (one mode, so its minADE_K is its ADE), on `data` with `maps`.
+
+    Raises `DataError` when the dataset's N differs from the one the model was trained on.
+    """
+    ds = predictor_dataset(cfg, data, maps)
+    if ds.num_points != record["num_points"]:
+        raise DataError(
+            f"dataset {data} has N = {ds.num_points} points per element but the predictor was "
+            f"trained with N = {record['num_points']}"
+        )
+    metrics = {(who, what): ForecastMetrics() for who in WHO for what in ("model", "cv")}
+    f = cfg.model.future_steps
+    with torch.inference_mode():
+        for batch in iterate_batches(ds, batch_size, cfg.model.map_rank):
+            inp = batch.inputs
+            b, a = inp.agent_mask.shape
+            modes = model(inp).loc_scene().reshape(b * a, cfg.model.num_modes, f, 2).numpy()
+            hist = inp.history.reshape(b * a, -1, 2).numpy()
+            cv = constant_velocity_forecast(hist, inp.history_valid.reshape(b * a, -1).numpy(), f)
+            fut, fvalid = batch.future.reshape(b * a, f, 2), batch.future_valid.reshape(b * a, f)
+            mask = inp.agent_mask.numpy()
+            ego = np.zeros_like(mask)
+            ego[np.arange(b), batch.ego_index.numpy()] = True
+            for who, sel in (("ego", (ego & mask).reshape(-1)), ("all", mask.reshape(-1))):
+                t, v = fut.numpy()[sel], fvalid.numpy()[sel]
+                metrics[who, "model"].update(modes[sel], t, v)
+                metrics[who, "cv"].update(cv[sel], t, v)
+    k = cfg.model.num_modes
+
+    def table(what: str) -> dict[str, dict[str, float]]:
+        res = {who: metrics[who, what].compute() for who in WHO}
+        return {
+            f"minADE{k}": {w: r["minADE"] for w, r in res.items()},
+            f"minFDE{k}": {w: r["minFDE"] for w, r in res.items()},
+            "MR": {w: r["MR"] for w, r in res.items()},
+        }
+
+    return {
+        **table("model"),
+        "constant_velocity": table("cv"),
+        "count": {who: metrics[who, "model"].count for who in WHO},
+        "keyframes": len(ds),
+        "skipped": ds.skipped,
+        "data": str(Path(data).resolve()),
+        "maps": str(maps),
+        "map_head": ds.map_head,
+    }
