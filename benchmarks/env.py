@@ -1,0 +1,179 @@
+"""Closed-loop env throughput: simulated seconds per wall-clock second, one process.
+
+Three measurements in the same run, on one core (BLAS and torch limited to one thread):
+
+- ``pipeline_sim_s_per_s``: the whole env step at 10 Hz on the SUMO backend — traffic, the
+  ego's bicycle model, GT patch, corruptor, map estimate (``observation`` with its LRPD
+  decomposition), constant-velocity forecasts, safety metrics — plus the built-in planner's
+  decision; ``pipeline_predictor_sim_s_per_s`` the same with the HiVT-style predictor instead
+  of constant velocity (``--predictor RUN``, else a randomly initialised predictor of the
+  default HiVT-64 size: throughput does not depend on the weights);
+- ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
+  fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
+- ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
+  simulation (1 Hz policy, Kinematics observation, IDLE action) with the same number of
+  vehicles as the SUMO runs had on average (``vehicles``).
+
+Rates are simulated seconds per wall-clock second; the ``cpu_`` keys give the same per second
+of this process's CPU time, which is what a shared machine does not distort (on an idle core
+the two agree). Prints JSON: {"pipeline_sim_s_per_s": float, "sim_only_sim_s_per_s": float,
+"highway_v0_sim_s_per_s": float, "vehicles": int, "pipeline_predictor_sim_s_per_s": float,
+"cpu_...": float, "sim_only_over_highway_v0": float, "load_average": float}.
+
+    python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy loads: one core per measurement
+
+import argparse  # noqa: E402  (the thread limits above come first)
+import json  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+import simbench.env  # noqa: E402, F401  (registers the ids)
+from simbench.env.planner import LanePlanner  # noqa: E402
+
+CONFIG = {
+    "scenario": "correlated",
+    "road_seed": 1,
+    "map_estimator": "observation",
+    "map_uncertainty": "full",
+    "traffic": {"insertion_rate": 2.0, "warmup_s": 30.0},
+    "terminate_on_collision": False,
+    "terminate_on_offroad": False,
+}
+
+
+class Clock:
+    """Wall-clock and process CPU seconds of a block."""
+
+    def __enter__(self) -> Clock:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self._wall
+        self.cpu = time.process_time() - self._cpu
+
+
+def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, float]:
+    """(sim s per wall s, per CPU s, mean vehicles) of env + planner over `seconds`."""
+    env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds, **extra})
+    obs, _ = env.reset(seed=seed)
+    planner = LanePlanner.for_env(env, rng=np.random.default_rng(seed))
+    vehicles, steps, done = [], 0, False
+    with Clock() as clock:
+        while not done:
+            obs, _, term, trunc, _ = env.step(planner.act(obs))
+            vehicles.append(len(env.unwrapped._history._frames[-1][0].ids) + 1)
+            steps += 1
+            done = term or trunc
+    env.close()
+    return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles))
+
+
+def sim_only(seconds: float, seed: int) -> tuple[float, float, float]:
+    """(sim s per wall s, per CPU s, mean vehicles) of the SUMO backend stepping the ego."""
+    env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds}).unwrapped
+    env.reset(seed=seed)
+    backend, model = env._backend, env.config.kinematics
+    ego = env._ego.copy()
+    vehicles = []
+    steps = round(seconds / 0.1)
+    with Clock() as clock:
+        for _ in range(steps):
+            ego = model.step(ego, 0.0, 0.0, 0.1)
+            frame = backend.step(ego)
+            vehicles.append(len(frame.ids) + 1)
+    env.close()
+    return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles))
+
+
+def highway_v0(vehicles: int, seconds: float, seed: int) -> tuple[float, float]:
+    """(sim s per wall s, per CPU s) of highway-env's highway-v0 with `vehicles` vehicles
+    (the ego included) at its default 15 Hz simulation and 1 Hz policy."""
+    import highway_env  # noqa: F401
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make("highway-v0", disable_env_checker=True)
+    env.unwrapped.configure({"vehicles_count": max(vehicles - 1, 1)})
+    env.reset(seed=seed)
+    policy_dt = 1.0 / env.unwrapped.config["policy_frequency"]
+    idle = 1  # DiscreteMetaAction IDLE
+    simulated = 0.0
+    with Clock() as clock:
+        while simulated < seconds:
+            _, _, term, trunc, _ = env.step(idle)
+            simulated += policy_dt
+            if term or trunc:
+                env.reset()
+    env.close()
+    return simulated / clock.wall, simulated / clock.cpu
+
+
+def untrained_predictor(root: Path) -> Path:
+    """A predictor run directory with the default config and random weights."""
+    import torch
+    from safetensors.torch import save_file
+
+    from simbench.config import to_dict
+    from simbench.io import atomic_write_json
+    from simbench.models.predictor.model import HiVTPredictor
+    from simbench.train.predictor import PredictorRunConfig
+
+    cfg = PredictorRunConfig()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = HiVTPredictor(cfg.model)
+    save_file(model.state_dict(), str(root / "model.safetensors"))
+    atomic_write_json(root / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
+    return root
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--predictor", help="a trained predictor run (default: random weights)")
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    pipe, pipe_cpu, veh_pipe = pipeline(args.seconds, args.seed, {})
+    sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
+    vehicles = round((veh_pipe + veh_sim) / 2)
+    hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = args.predictor or str(untrained_predictor(Path(tmp)))
+        extra = {"forecaster": "predictor", "predictor_run": run}
+        pred, pred_cpu, _ = pipeline(args.seconds, args.seed, extra)
+    out = {
+        "pipeline_sim_s_per_s": round(pipe, 3),
+        "sim_only_sim_s_per_s": round(sim, 2),
+        "highway_v0_sim_s_per_s": round(hw, 3),
+        "vehicles": vehicles,
+        "pipeline_predictor_sim_s_per_s": round(pred, 3),
+        "cpu_pipeline_sim_s_per_s": round(pipe_cpu, 3),
+        "cpu_sim_only_sim_s_per_s": round(sim_cpu, 2),
+        "cpu_highway_v0_sim_s_per_s": round(hw_cpu, 3),
+        "cpu_pipeline_predictor_sim_s_per_s": round(pred_cpu, 3),
+        "sim_only_over_highway_v0": round(sim / hw, 1),
+        "cpu_sim_only_over_highway_v0": round(sim_cpu / hw_cpu, 1),
+        "load_average": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

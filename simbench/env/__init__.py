@@ -1,0 +1,44 @@
+"""The closed-loop gymnasium env, registered on import.
+
+    import gymnasium as gym
+    import simbench.env  # registers the ids
+
+    env = gym.make("simbench/ClosedLoop-v0", config={"episode_s": 15.0})
+    obs, info = env.reset(seed=0)
+
+Ids: ``simbench/ClosedLoop-v0`` (default backend SUMO; ``config["backend"]`` chooses),
+``simbench/ClosedLoop-SUMO-v0`` and ``simbench/ClosedLoop-Highway-v0`` (highway-env's
+highway-v0 road and traffic). The built-in planner is `simbench.env.planner.LanePlanner`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from simbench.env.config import ClosedLoopConfig
+from simbench.env.env import ClosedLoopEnv, HighwayClosedLoopEnv, SumoClosedLoopEnv
+
+ENV_IDS = {
+    "simbench/ClosedLoop-v0": "simbench.env.env:ClosedLoopEnv",
+    "simbench/ClosedLoop-SUMO-v0": "simbench.env.env:SumoClosedLoopEnv",
+    "simbench/ClosedLoop-Highway-v0": "simbench.env.env:HighwayClosedLoopEnv",
+}
+
+
+def register_envs() -> None:
+    """Register the ids with gymnasium (idempotent)."""
+    for env_id, entry_point in ENV_IDS.items():
+        if env_id not in gym.envs.registry:
+            gym.register(env_id, entry_point=entry_point)
+
+
+register_envs()
+
+__all__ = [
+    "ENV_IDS",
+    "ClosedLoopConfig",
+    "ClosedLoopEnv",
+    "HighwayClosedLoopEnv",
+    "SumoClosedLoopEnv",
+    "register_envs",
+]

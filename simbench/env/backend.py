@@ -1,0 +1,107 @@
+"""Simulation backends of the closed-loop env: the registry, the base class and the world state.
+
+A backend owns one traffic simulator for one episode at a time. ``start`` simulates a warm-up
+in which the simulator drives the ego too, and returns the last frames of it (the ego's and
+the agents' histories); from then on the env moves the ego with its own bicycle model and
+``step`` places it and advances the traffic by one 0.1 s step. Backends register with
+``@ENV_BACKENDS.register(name)`` and say which road sources they run on.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from simbench.config import from_dict
+from simbench.errors import SimbenchError
+from simbench.registry import Registry
+from simbench.roads.source import RoadBuild
+
+DT = 0.1  # seconds per env step (10 Hz)
+
+
+class SimulatorError(SimbenchError):
+    """The traffic simulator failed or went away mid-episode; `reset()` starts a new one."""
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """The simulated world at one step, world frame (metres, radians, m/s).
+
+    ego: (4,) float64 (x, y, yaw, speed) of the ego's centre; ego_size: (2,) (length, width).
+    ids: (A,) int64, the other vehicles' ids, stable within an episode (first-seen order).
+    position: (A, 2) centres; heading: (A,); velocity: (A, 2) of the centre; size: (A, 2).
+    """
+
+    ego: np.ndarray
+    ego_size: np.ndarray
+    ids: np.ndarray
+    position: np.ndarray
+    heading: np.ndarray
+    velocity: np.ndarray
+    size: np.ndarray
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(A, 5) [x, y, yaw, length, width] of the other vehicles."""
+        return np.concatenate([self.position, self.heading[:, None], self.size], axis=1)
+
+    @property
+    def ego_box(self) -> np.ndarray:
+        return np.array([*self.ego[:3], *self.ego_size])
+
+
+class SimBackend(ABC):
+    """One traffic simulator; see the module docstring.
+
+    Subclasses set `name`, `Config` (a frozen dataclass validated in `__post_init__`) and
+    `road_sources` (the road source names whose builds they run on).
+    """
+
+    name: ClassVar[str]
+    Config: ClassVar[type]
+    road_sources: ClassVar[tuple[str, ...]]
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> SimBackend:
+        return cls(from_dict(cls.Config, params, prefix=f"traffic.{cls.name}"))
+
+    @abstractmethod
+    def start(
+        self, build: RoadBuild, rng: np.random.Generator, history_steps: int, episode_s: float
+    ) -> list[Frame]:
+        """Start an episode on `build`: warm up, and return the last `history_steps` + 1
+        frames (oldest first; the last is the current one), in which the simulator drove the
+        ego. `rng` is the only source of randomness; `episode_s` sizes the traffic demand."""
+
+    @abstractmethod
+    def step(self, ego: np.ndarray) -> Frame:
+        """Place the ego at state `ego` (4,) = (x, y, yaw, speed) and advance the traffic by
+        one step of `DT` seconds; returns the new frame. Raises `SimulatorError` when the
+        simulator has gone away."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the simulator (idempotent)."""
+
+
+ENV_BACKENDS: Registry[type[SimBackend]] = Registry("env backend")
+
+
+def make_backend(name: str, params: dict[str, Any] | None = None) -> SimBackend:
+    """Build backend `name` from its `traffic` table."""
+    import_builtin_backends()
+    return ENV_BACKENDS.get(name).from_params(params or {})
+
+
+def import_builtin_backends() -> None:
+    from simbench.env import highway_backend, sumo_backend  # noqa: F401  (registers them)
+
+
+__all__ = ["DT", "ENV_BACKENDS", "Frame", "SimBackend", "SimulatorError", "make_backend"]

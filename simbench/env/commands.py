@@ -1,0 +1,103 @@
+"""`simbench rollout`: paired closed-loop rollouts of map-source variants, with 95 % CIs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from simbench.cli_args import output_path, params_from_args
+from simbench.config import check_range
+from simbench.env.rollout import (
+    DEFAULT_VARIANTS,
+    RolloutSpec,
+    forecaster_config,
+    format_table,
+    jsonable,
+    run_rollouts,
+    summarize,
+    variant_config,
+)
+from simbench.errors import ConfigError
+from simbench.io import atomic_write_json
+
+ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    check_range("--episodes", args.episodes, 1, 10_000_000)
+    check_range("--workers", args.workers, 1, 1024)
+    check_range("--episode-s", args.episode_s, 0.1, 3600.0)
+    out = output_path(args.out) if args.out else None
+    sources = args.map_source or list(DEFAULT_VARIANTS)
+    if len(set(sources)) != len(sources):
+        raise ConfigError(f"--map-source values repeat: {sources}")
+    env_config = {
+        "scenario": args.scenario,
+        "episode_s": args.episode_s,
+        **forecaster_config(args.predictor),
+        **params_from_args(args.param),
+    }
+    spec = RolloutSpec(
+        variants=tuple((s, variant_config(s)) for s in sources),
+        env_id=ENV_IDS[args.backend],
+        env_config=env_config,
+        planner=params_from_args(args.planner_param),
+        episodes=args.episodes,
+        seed=args.seed,
+    )
+    start = time.perf_counter()
+    results = run_rollouts(spec, workers=args.workers, progress=not args.json)
+    summary = {
+        "scenario": args.scenario,
+        "backend": args.backend,
+        "predictor": args.predictor,
+        "episodes": args.episodes,
+        "episode_s": args.episode_s,
+        "seed": args.seed,
+        "workers": args.workers,
+        "wall_s": round(time.perf_counter() - start, 2),
+        **summarize(results, spec),
+    }
+    summary = jsonable(summary)
+    if out is not None:
+        atomic_write_json(out, {"summary": summary, "episodes": jsonable(results)})
+    if args.json:
+        print(json.dumps(summary, sort_keys=True, allow_nan=False))
+    else:
+        print(format_table(summary))
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "rollout",
+        help="closed-loop rollouts of map-source variants (paired, with 95%% CIs)",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--scenario", default="correlated", help="scenario name or TOML path")
+    p.add_argument(
+        "--map-source",
+        action="append",
+        metavar="SOURCE",
+        help="oracle | observation-det | observation-iid | observation-lrpd | mapper:RUN; "
+        "repeat for several variants (default: oracle, observation-det, observation-iid, "
+        "observation-lrpd)",
+    )
+    p.add_argument(
+        "--predictor", default="cv", help="cv | oracle | a predictor run directory (default cv)"
+    )
+    p.add_argument("--episodes", type=int, default=10, help="episodes per variant")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (spawned)")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default %(default)s)")
+    p.add_argument("--episode-s", type=float, default=20.0, help="episode length, seconds")
+    p.add_argument("--backend", choices=sorted(ENV_IDS), default="sumo")
+    p.add_argument(
+        "--param", "-p", action="append", metavar="KEY=VALUE", help="env config key (TOML value)"
+    )
+    p.add_argument(
+        "--planner-param", action="append", metavar="KEY=VALUE", help="planner config key"
+    )
+    p.add_argument("--out", help="also write the summary and every episode's scores (JSON)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_rollout)

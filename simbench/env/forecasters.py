@@ -1,0 +1,234 @@
+"""Forecasters of the closed-loop env: K-mode futures of the other agents, ego frame.
+
+Agent states reach the env exactly (no tracking noise); the forecasters differ in what they
+make of them:
+
+- ``constant_velocity``: the velocity of the last two history positions, held for F steps.
+- ``oracle``: constant velocity of the *true* current velocity vector reported by the
+  simulator (not the finite difference). The true future is not known in closed loop — the
+  traffic reacts to the ego — so this is the "oracle futures" ablation the env can afford:
+  perfect state knowledge, no learned motion model.
+- ``predictor``: a trained HiVT-style predictor run, fed the agents' histories (ego first) and
+  the estimated map with its uncertainty features.
+
+Both constant-velocity forecasters give one mode of probability 1 (the other K − 1 modes copy
+it with probability 0, so the space is the same) and Laplace scales growing linearly with the
+horizon t and with the speed v: ``CV_SCALE0 + CV_SCALE_RATE · v · t`` along the agent's
+motion (its heading when it stands still) and ``CV_LATERAL_SCALE0 + (CV_LATERAL_SCALE_RATE0 +
+CV_LATERAL_SCALE_RATE · v) · t`` across it (at 10 m/s and 3 s: 3.2 m and 0.85 m, about the
+constant-velocity errors on SUMO traffic; a standing car stays within 0.2 m / 0.25 m), turned
+into scales along the ego-frame axes as |R|·b (the axis-aligned bound of the rotated scales,
+as for the predictor's agent-frame scales).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from simbench.errors import ConfigError
+from simbench.models.predictor.data import MapEstimate
+from simbench.registry import Registry
+
+CV_SCALE0 = 0.2  # metres
+CV_SCALE_RATE = 0.1  # metres per (m/s of speed · s of horizon)
+CV_LATERAL_SCALE0 = 0.1  # metres
+CV_LATERAL_SCALE_RATE0 = 0.05  # metres per second of horizon
+CV_LATERAL_SCALE_RATE = 0.02  # metres per (m/s · s)
+
+
+@dataclass(frozen=True, eq=False)
+class AgentHistory:
+    """Tracks of the ego (row 0) and the observed agents (rows 1..A), ego frame.
+
+    position: (1+A, H+1, 2) metres, the last step is the current one; valid: (1+A, H+1) bool;
+    heading: (1+A,) current heading, rad; velocity: (1+A, 2) current true velocity, m/s.
+    """
+
+    position: np.ndarray
+    valid: np.ndarray
+    heading: np.ndarray
+    velocity: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastArrays:
+    """Forecasts of the A agents (no ego row), ego frame.
+
+    loc: (A, K, F, 2) metres; prob: (A, K), rows sum to 1; scale: (A, K, F, 2) Laplace
+    scales along the ego-frame axes, metres.
+    """
+
+    loc: np.ndarray
+    prob: np.ndarray
+    scale: np.ndarray
+
+
+class Forecaster(ABC):
+    """History + map estimate -> `ForecastArrays` with K modes over F steps of `dt`."""
+
+    name: ClassVar[str]
+
+    def __init__(self, num_modes: int, future_steps: int, dt: float = 0.1) -> None:
+        self.num_modes = num_modes
+        self.future_steps = future_steps
+        self.dt = dt
+
+    @abstractmethod
+    def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays: ...
+
+    def _constant_velocity(
+        self, current: np.ndarray, velocity: np.ndarray, heading: np.ndarray
+    ) -> ForecastArrays:
+        """CV forecasts from positions (A, 2), velocities (A, 2) and headings (A,)."""
+        a, k, f = len(current), self.num_modes, self.future_steps
+        t = np.arange(1, f + 1) * self.dt
+        path = current[:, None] + t[None, :, None] * velocity[:, None]  # (A, F, 2)
+        loc = np.broadcast_to(path[:, None], (a, k, f, 2)).copy()
+        prob = np.zeros((a, k))
+        prob[:, 0] = 1.0
+        speed = np.linalg.norm(velocity, axis=1)
+        course = np.where(speed > 0.5, np.arctan2(velocity[:, 1], velocity[:, 0]), heading)
+        c, s = np.abs(np.cos(course))[:, None], np.abs(np.sin(course))[:, None]
+        v = speed[:, None]
+        lon = CV_SCALE0 + CV_SCALE_RATE * v * t  # (A, F)
+        lat = CV_LATERAL_SCALE0 + (CV_LATERAL_SCALE_RATE0 + CV_LATERAL_SCALE_RATE * v) * t
+        scale = np.stack([c * lon + s * lat, s * lon + c * lat], -1)  # (A, F, 2)
+        scale = np.broadcast_to(scale[:, None], (a, k, f, 2)).copy()
+        return ForecastArrays(loc, prob, scale)
+
+
+FORECASTERS: Registry[type[Forecaster]] = Registry("forecaster")
+
+
+@FORECASTERS.register("constant_velocity")
+class ConstantVelocity(Forecaster):
+    name = "constant_velocity"
+
+    def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
+        pos, valid = history.position[1:], history.valid[1:]
+        both = valid[:, -1] & valid[:, -2]
+        vel = np.where(both[:, None], (pos[:, -1] - pos[:, -2]) / self.dt, 0.0)
+        return self._constant_velocity(pos[:, -1], vel, history.heading[1:])
+
+
+@FORECASTERS.register("oracle")
+class OracleVelocity(Forecaster):
+    name = "oracle"
+
+    def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
+        return self._constant_velocity(
+            history.position[1:, -1], history.velocity[1:], history.heading[1:]
+        )
+
+
+@FORECASTERS.register("predictor")
+class PredictorForecaster(Forecaster):
+    """A trained predictor run (`simbench.train.predictor.load_predictor`)."""
+
+    name = "predictor"
+
+    def __init__(
+        self,
+        num_modes: int,
+        future_steps: int,
+        history_steps: int,
+        run: str | Path,
+        dt: float = 0.1,
+    ) -> None:
+        super().__init__(num_modes, future_steps, dt)
+        import torch
+
+        from simbench.train.predictor import load_predictor
+
+        self._torch = torch
+        self.model, cfg, _ = load_predictor(run)
+        mc = cfg.model
+        if mc.num_modes != num_modes or mc.future_steps != future_steps:
+            raise ConfigError(
+                f"predictor run {run} forecasts K = {mc.num_modes} modes over F = "
+                f"{mc.future_steps} steps; set num_modes = {mc.num_modes} and horizon_s = "
+                f"{mc.future_steps * dt:g}"
+            )
+        if mc.history_steps > history_steps:
+            raise ConfigError(
+                f"predictor run {run} needs {mc.history_steps} history steps; set history_s >= "
+                f"{mc.history_steps * dt:g}"
+            )
+        self.rank = mc.map_rank
+        self.max_agents = mc.max_agents
+
+    def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
+        torch = self._torch
+        from simbench.models.predictor.inputs import PredictorInput
+
+        a1 = min(len(history.position), self.max_agents)
+        m = map_estimate
+        lowrank = np.zeros((*m.lowrank.shape[:3], self.rank), np.float32)
+        r = min(self.rank, m.lowrank.shape[-1])
+        lowrank[..., :r] = m.lowrank[..., :r]
+        e = len(m.classes)
+        emask = np.ones(max(e, 1), bool)
+        if e == 0:  # the model needs one (masked) element
+            emask[:] = False
+
+        def pad(x: np.ndarray) -> np.ndarray:
+            if e:
+                return x
+            return np.zeros((1, *x.shape[1:]), x.dtype)
+
+        def t(x: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(x)).to(dtype)[None]
+
+        inp = PredictorInput(
+            history=t(history.position[:a1]),
+            history_valid=t(history.valid[:a1], torch.bool),
+            heading=t(history.heading[:a1]),
+            agent_mask=t(history.valid[:a1, -1], torch.bool),
+            map_mean=t(pad(m.mean)),
+            map_cov=t(pad(m.point_cov)),
+            map_lowrank=t(pad(lowrank)),
+            map_score=t(pad(m.scores)),
+            map_class=t(pad(m.classes), torch.long),
+            map_mask=t(emask, torch.bool),
+        )
+        with torch.inference_mode():
+            out = self.model(inp)
+            loc = out.loc_scene()[0, 1:].double().numpy()
+            prob = out.probs[0, 1:].double().numpy()
+            c, s = torch.cos(out.heading[0, 1:]), torch.sin(out.heading[0, 1:])
+            b = out.scale[0, 1:].double()  # local frame (A, K, F, 2)
+            # Axis-aligned bound of the rotated scales: |R| b.
+            c = c.abs().double()[:, None, None]
+            s = s.abs().double()[:, None, None]
+            scale = torch.stack([c * b[..., 0] + s * b[..., 1], s * b[..., 0] + c * b[..., 1]], -1)
+        a = len(history.position) - 1
+        if a1 - 1 < a:  # agents beyond the model's max_agents: constant velocity
+            rest = self._constant_velocity(
+                history.position[a1:, -1], history.velocity[a1:], history.heading[a1:]
+            )
+            loc = np.concatenate([loc, rest.loc])
+            prob = np.concatenate([prob, rest.prob])
+            scale = np.concatenate([scale.numpy(), rest.scale])
+            return ForecastArrays(loc, prob, scale)
+        return ForecastArrays(loc, prob, scale.numpy())
+
+
+__all__ = [
+    "CV_LATERAL_SCALE0",
+    "CV_LATERAL_SCALE_RATE",
+    "CV_LATERAL_SCALE_RATE0",
+    "CV_SCALE0",
+    "CV_SCALE_RATE",
+    "FORECASTERS",
+    "AgentHistory",
+    "ConstantVelocity",
+    "ForecastArrays",
+    "Forecaster",
+    "OracleVelocity",
+    "PredictorForecaster",
+]

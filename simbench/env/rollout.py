@@ -1,0 +1,314 @@
+"""Paired closed-loop rollouts: several map-source variants on the same episodes, with CIs.
+
+Episode i of every variant uses the same seeds, ``SeedSequence(root, spawn_key=(i,))``: one
+for the env (road, traffic, noise and route, see `ClosedLoopEnv.reset`) and one for the
+planner's map samples. The variants differ only in how the ego perceives the map, so
+differences between them are paired. A worker runs all variants of an episode in turn (their
+road is built once, `simbench.env.roads`); workers are spawned processes, one libsumo each,
+with one BLAS/torch thread, so every episode's result is the same for any number of workers.
+
+Summaries: per variant and metric the mean and a 95 % percentile-bootstrap interval over
+episodes (2000 resamples, seeded by the root seed), and the paired differences against the
+baseline variant (``observation-iid`` when present, else the first) with their own bootstrap
+intervals over the per-episode differences.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from simbench.config import check_range
+from simbench.errors import ConfigError
+
+BOOTSTRAP_RESAMPLES = 2000
+REPORTED = (
+    "score",
+    "collision",
+    "offroad",
+    "progress_m",
+    "progress_ratio",
+    "min_ttc_s",
+    "ttc_below_s",
+    "comfort_ratio",
+    "lane_deviation_mean_m",
+    "lane_keeping",
+    "forecast_minADE",
+    "forecast_minFDE",
+    "forecast_MR",
+    "duration_s",
+)
+OBSERVATION_VARIANTS = {
+    "oracle": {"map_estimator": "oracle", "map_uncertainty": "none"},
+    "observation-lrpd": {"map_estimator": "observation", "map_uncertainty": "full"},
+    "observation-iid": {"map_estimator": "observation", "map_uncertainty": "diag"},
+    "observation-det": {"map_estimator": "observation", "map_uncertainty": "none"},
+}
+DEFAULT_VARIANTS = ("oracle", "observation-det", "observation-iid", "observation-lrpd")
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def variant_config(map_source: str) -> dict[str, Any]:
+    """Env config keys of a ``--map-source`` value: one of `OBSERVATION_VARIANTS`, or
+    ``mapper:RUN`` (a trained mapper run directory, its full uncertainty)."""
+    if map_source in OBSERVATION_VARIANTS:
+        return dict(OBSERVATION_VARIANTS[map_source])
+    if map_source.startswith("mapper:") and len(map_source) > len("mapper:"):
+        run = map_source.split(":", 1)[1]
+        return {"map_estimator": "mapper", "mapper_run": run, "map_uncertainty": "full"}
+    known = ", ".join([*OBSERVATION_VARIANTS, "mapper:RUN"])
+    raise ConfigError(f"unknown map source {map_source!r}; use one of {known}")
+
+
+def forecaster_config(predictor: str) -> dict[str, Any]:
+    """Env config keys of a ``--predictor`` value: ``cv``, ``oracle`` or a predictor run."""
+    if predictor == "cv":
+        return {"forecaster": "constant_velocity"}
+    if predictor == "oracle":
+        return {"forecaster": "oracle"}
+    return {"forecaster": "predictor", "predictor_run": predictor}
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """What to run: variants (name, env config), shared env config, planner config."""
+
+    variants: tuple[tuple[str, dict[str, Any]], ...]
+    env_id: str = "simbench/ClosedLoop-v0"
+    env_config: dict[str, Any] = field(default_factory=dict)
+    planner: dict[str, Any] = field(default_factory=dict)
+    episodes: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.variants:
+            raise ConfigError("a rollout needs at least one variant")
+        names = [n for n, _ in self.variants]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"duplicate variants in {names}")
+        check_range("episodes", self.episodes, 1, 10_000_000)
+        check_range("seed", self.seed, 0, 2**63 - 1)
+
+    def config_of(self, variant: int) -> dict[str, Any]:
+        return {**self.env_config, **self.variants[variant][1]}
+
+
+def episode_seeds(root: int, episode: int) -> tuple[int, int]:
+    """(env seed, planner seed) of episode `episode`."""
+    env_ss, planner_ss = np.random.SeedSequence(root, spawn_key=(episode,)).spawn(2)
+    to_int = lambda ss: int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))  # noqa: E731
+    return to_int(env_ss), to_int(planner_ss)
+
+
+def validate(spec: RolloutSpec) -> None:
+    """Build (and close) every variant's env once here, so config errors surface before any
+    worker starts."""
+    import gymnasium as gym
+
+    import simbench.env  # noqa: F401  (registers the ids)
+    from simbench.config import from_dict
+    from simbench.env.planner import PlannerConfig
+
+    from_dict(PlannerConfig, spec.planner, "planner")
+    for v in range(len(spec.variants)):
+        gym.make(spec.env_id, config=spec.config_of(v)).close()
+
+
+# --- workers ----------------------------------------------------------------------------------
+_ENVS: dict[str, Any] = {}  # this worker's envs, by id and config
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
+    """All variants of one episode, in this process: one summary dict per variant."""
+    import gymnasium as gym
+
+    import simbench.env  # noqa: F401
+    from simbench.env.planner import LanePlanner
+
+    env_seed, planner_seed = episode_seeds(spec.seed, episode)
+    out = []
+    for v, (name, _) in enumerate(spec.variants):
+        key = json.dumps([spec.env_id, spec.config_of(v)], sort_keys=True, default=str)
+        env = _ENVS.get(key)
+        if env is None:
+            env = _ENVS[key] = gym.make(spec.env_id, config=spec.config_of(v))
+        planner = LanePlanner.for_env(env, spec.planner, np.random.default_rng(planner_seed))
+        start = time.perf_counter()
+        try:
+            obs, _ = env.reset(seed=env_seed)
+            done = False
+            info: dict[str, Any] = {}
+            while not done:
+                obs, _, terminated, truncated, info = env.step(planner.act(obs))
+                done = terminated or truncated
+        finally:
+            env.close()  # frees libsumo for the next variant
+        summary = dict(info["episode"])
+        out.append(
+            {
+                "variant": name,
+                "episode": episode,
+                "env_seed": env_seed,
+                "wall_s": time.perf_counter() - start,
+                **summary,
+            }
+        )
+    return out
+
+
+def _run_task(args: tuple[RolloutSpec, int]) -> list[dict[str, Any]]:
+    return run_episode(*args)
+
+
+def run_rollouts(
+    spec: RolloutSpec, workers: int = 1, progress: bool = False
+) -> list[dict[str, Any]]:
+    """Every episode of every variant, in (episode, variant) order whatever `workers`."""
+    check_range("workers", workers, 1, 1024)
+    validate(spec)
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})  # inherited by the spawned workers
+    try:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(min(workers, spec.episodes), initializer=_worker_init) as pool:
+            tasks = [(spec, i) for i in range(spec.episodes)]
+            results = []
+            it = pool.imap_unordered(_run_task, tasks)
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(it, total=len(tasks), desc="episodes", unit="ep")
+            for rows in it:
+                results.extend(rows)
+            pool.close()
+            pool.join()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    order = {name: i for i, (name, _) in enumerate(spec.variants)}
+    results.sort(key=lambda r: (r["episode"], order[r["variant"]]))
+    return results
+
+
+def jsonable(obj: Any) -> Any:
+    """`obj` with non-finite floats (nan: nothing to score, e.g. no forecast matured) as None,
+    so that it is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+# --- statistics -------------------------------------------------------------------------------
+def bootstrap_ci(
+    values: np.ndarray, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES
+) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of the mean of `values` (n,); (nan, nan) if empty."""
+    values = np.asarray(values, np.float64)
+    if len(values) == 0:
+        return float("nan"), float("nan")
+    idx = rng.integers(0, len(values), (resamples, len(values)))
+    means = values[idx].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def summarize(
+    results: list[dict[str, Any]], spec: RolloutSpec, baseline: str | None = None
+) -> dict[str, Any]:
+    """Per-variant means with 95 % CIs and paired differences against `baseline`."""
+    names = [n for n, _ in spec.variants]
+    if baseline is None:
+        baseline = "observation-iid" if "observation-iid" in names else names[0]
+    table = {n: {r["episode"]: r for r in results if r["variant"] == n} for n in names}
+    out: dict[str, Any] = {}
+    for name in names:
+        rows = table[name]
+        rng = np.random.default_rng(spec.seed)
+        metrics = {}
+        for m in REPORTED:
+            vals = np.array([rows[e][m] for e in sorted(rows)], np.float64)
+            vals = vals[np.isfinite(vals)]
+            lo, hi = bootstrap_ci(vals, rng)
+            mean = float(vals.mean()) if len(vals) else float("nan")
+            metrics[m] = {"mean": mean, "ci95": [lo, hi], "n": len(vals)}
+        paired = {}
+        if name != baseline:
+            base = table[baseline]
+            for m in REPORTED:
+                eps = sorted(set(rows) & set(base))
+                d = np.array([rows[e][m] - base[e][m] for e in eps], np.float64)
+                d = d[np.isfinite(d)]
+                lo, hi = bootstrap_ci(d, rng)
+                paired[m] = {
+                    "mean": float(d.mean()) if len(d) else float("nan"),
+                    "ci95": [lo, hi],
+                    "n": len(d),
+                }
+        out[name] = {
+            "metrics": metrics,
+            "reasons": dict(sorted(Counter(r["reason"] for r in rows.values()).items())),
+            f"paired_minus_{baseline}": paired,
+        }
+    return {"baseline": baseline, "variants": out}
+
+
+def format_table(
+    summary: dict[str, Any], metrics: tuple[str, ...] = ("collision", "offroad", "score")
+) -> str:
+    """A plain-text table: mean [95 % CI] per variant, and the paired difference vs baseline."""
+    base = summary["baseline"]
+    header = ["variant", *metrics, *(f"Δ{m} vs {base}" for m in metrics)]
+    lines = [" | ".join(header)]
+    for name, v in summary["variants"].items():
+        cells = [name]
+        for m in metrics:
+            x = v["metrics"][m]
+            cells.append(f"{x['mean']:.3f} [{x['ci95'][0]:.3f}, {x['ci95'][1]:.3f}]")
+        paired = v[f"paired_minus_{base}"]
+        for m in metrics:
+            if m in paired:
+                x = paired[m]
+                cells.append(f"{x['mean']:+.3f} [{x['ci95'][0]:+.3f}, {x['ci95'][1]:+.3f}]")
+            else:
+                cells.append("—")
+        lines.append(" | ".join(cells))
+    return "\n".join(lines)
+
+
+__all__ = [
+    "DEFAULT_VARIANTS",
+    "OBSERVATION_VARIANTS",
+    "REPORTED",
+    "RolloutSpec",
+    "bootstrap_ci",
+    "episode_seeds",
+    "forecaster_config",
+    "format_table",
+    "jsonable",
+    "run_episode",
+    "run_rollouts",
+    "summarize",
+    "variant_config",
+]

@@ -1,0 +1,364 @@
+"""Env backend `sumo`: libsumo traffic that reacts to an ego moved by the env's bicycle model.
+
+Episode start: SUMO loads the road build's network, gets randomTrips-style demand (Poisson
+departures of `insertion_rate` vehicles per second over the warm-up and the episode, random
+routed trips, as the `sumo` traffic backend) and an ego vehicle ``"ego"`` on the longest of
+`ego_route_tries` random routes, departing so that SUMO has driven it for the history window
+when the warm-up ends. From then on SUMO never moves the ego: every step places it with
+``libsumo.vehicle.moveToXY(..., keepRoute=2)`` (exact position, mapped to the closest lane of
+the whole network, its route extended or replaced as it goes), so the other vehicles see it on
+their lanes, follow it, yield to it and react to its speed (SUMO derives the ego's speed from
+the distance it was moved). Where the ego's front bumper is beyond the edge of every lane,
+SUMO is given the nearest point on the nearest lane instead: SUMO 1.28 segfaults when a
+vehicle moved this way leaves the network with traffic around (`_on_network`). SUMO's own
+collision handling is off (``--collision.action none``); the env scores collisions itself.
+
+libsumo runs one simulation per process (a C++ singleton). A backend holds it from `start`
+until `close` (or the next `start`); starting while another simulation is loaded in the process
+(another env, a scene simulation) raises `SimbenchError`. Run several envs in separate
+processes — `simbench rollout --workers` does. libsumo is in-process: no child process exists to
+leak, and `close` frees the simulation; if it is closed behind the backend's back, the next
+`step` raises `SimulatorError` and the next `start` begins a fresh simulation.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simbench.config import check_range
+from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
+from simbench.errors import ConfigError, InputFileError, MissingDependencyError, SimbenchError
+from simbench.roads.source import RoadBuild
+from simbench.traffic.sumo import sumo_angle_to_heading
+
+EGO_ID = "ego"
+VEHICLE_CLASS = "passenger"
+# Origin/destination draws per background vehicle before it is dropped (disconnected pairs).
+ROUTE_TRIES = 20
+# The ego's route: random legs chained until their free-flow time reaches this many times the
+# episode (queues and the planner's own pace slow it down).
+EGO_ROUTE_MARGIN = 3.0
+EGO_ROUTE_MAX_LEGS = 50
+# libsumo reports this position for vehicles that are not on the network (teleporting).
+_INVALID = -1e9
+# The ego may wait at its departure (a blocked lane) at most this long past the warm-up.
+_MAX_DEPART_DELAY_S = 30.0
+
+# The backend holding this process's libsumo (weak: a backend dropped without close() closes
+# its simulation when collected, and does not block the next one).
+_ACTIVE: weakref.ref[SumoBackend] | None = None
+
+
+def _owner() -> SumoBackend | None:
+    return _ACTIVE() if _ACTIVE is not None else None
+
+
+def _release_libsumo(ls: Any) -> None:
+    """Close this process's libsumo simulation (if still loaded) and free the slot."""
+    global _ACTIVE
+    _ACTIVE = None
+    try:
+        if ls.simulation.isLoaded():
+            ls.close()
+    except (ls.TraCIException, ls.FatalTraCIError):
+        pass  # already gone
+
+
+@dataclass(frozen=True)
+class SumoEnvConfig:
+    """The env's `traffic` table for the `sumo` backend.
+
+    insertion_rate: mean departures per second over the whole network.
+    warmup_s: simulated before the episode starts (traffic fills the network), seconds; at
+        least the history window plus one second.
+    time_to_teleport: SUMO's --time-to-teleport, seconds; -1 disables teleports.
+    lane_change_duration: seconds a lane change of the traffic takes (SUMO's
+        --lanechange.duration); 0 makes them one-step jumps of a lane width.
+    """
+
+    insertion_rate: float = 0.5
+    warmup_s: float = 10.0
+    time_to_teleport: float = -1.0
+    lane_change_duration: float = 3.0
+
+    def __post_init__(self) -> None:
+        p = "traffic.sumo"
+        check_range(f"{p}.insertion_rate", self.insertion_rate, 0.0, 100.0)
+        check_range(f"{p}.warmup_s", self.warmup_s, 0.0, 3600.0)
+        if self.time_to_teleport != -1.0:
+            check_range(f"{p}.time_to_teleport", self.time_to_teleport, 0.0, 3600.0, lo_open=True)
+        check_range(f"{p}.lane_change_duration", self.lane_change_duration, 0.0, 10.0)
+
+
+@ENV_BACKENDS.register("sumo")
+class SumoBackend(SimBackend):
+    """libsumo traffic; see the module docstring."""
+
+    name = "sumo"
+    Config = SumoEnvConfig
+    road_sources = ("procedural", "sumo")
+
+    def __init__(self, config: SumoEnvConfig) -> None:
+        super().__init__(config)
+        self._ls: Any = None
+        self._release: weakref.finalize | None = None
+        self._ids: dict[str, int] = {}
+        self._size = np.array([5.0, 1.8])
+
+    # --- lifecycle --------------------------------------------------------------------------
+    def start(
+        self, build: RoadBuild, rng: np.random.Generator, history_steps: int, episode_s: float
+    ) -> list[Frame]:
+        global _ACTIVE
+        cfg: SumoEnvConfig = self.config
+        if build.sumo_net_file is None:
+            raise ConfigError(
+                "env backend 'sumo' needs a road with a SUMO network (procedural, sumo)"
+            )
+        net = Path(build.sumo_net_file)
+        if not net.is_file():
+            raise InputFileError(f"SUMO network file not found: {net}")
+        history_s = history_steps * DT
+        if cfg.warmup_s < history_s + 1.0:
+            raise ConfigError(
+                f"traffic.sumo.warmup_s = {cfg.warmup_s} must be at least history_s + 1 = "
+                f"{history_s + 1.0:g} s (SUMO drives the ego through the history window)"
+            )
+        ls = _libsumo()
+        self.close()
+        if _owner() is not None or ls.simulation.isLoaded():
+            raise SimbenchError(
+                "libsumo already runs a simulation in this process (another env or scene); "
+                "libsumo allows one per process: close it first or use separate processes"
+            )
+        cmd = [
+            "sumo",
+            "--net-file",
+            str(net),
+            "--step-length",
+            f"{DT}",
+            "--seed",
+            str(int(rng.integers(0, 2**31 - 1))),
+            "--time-to-teleport",
+            f"{cfg.time_to_teleport:g}",
+            "--lanechange.duration",
+            f"{cfg.lane_change_duration:g}",
+            "--collision.action",
+            "none",
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
+        ]
+        try:
+            ls.start(cmd)
+        except (ls.TraCIException, ls.FatalTraCIError) as exc:
+            raise InputFileError(f"SUMO cannot load network {net}: {exc}") from None
+        self._ls = ls
+        _ACTIVE = weakref.ref(self)
+        self._release = weakref.finalize(self, _release_libsumo, ls)
+        self._ids = {}
+        try:
+            return self._warm_up(ls, rng, history_steps, episode_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def _warm_up(
+        self, ls: Any, rng: np.random.Generator, history_steps: int, episode_s: float
+    ) -> list[Frame]:
+        cfg: SumoEnvConfig = self.config
+        edges = _passenger_edges(ls)
+        if len(edges) < 2:
+            raise InputFileError("the SUMO network needs at least two edges open to passenger cars")
+        horizon = cfg.warmup_s + episode_s
+        if cfg.insertion_rate > 0:
+            rate = cfg.insertion_rate
+            # Expected count plus a 6-sigma margin of exponential gaps, cut at the horizon.
+            n_max = int(rate * horizon + 6 * np.sqrt(rate * horizon) + 10)
+            departs = np.cumsum(rng.exponential(1.0 / rate, n_max))
+            for i, depart in enumerate(departs[departs < horizon]):
+                leg = _random_route(ls, rng, edges)
+                if leg is not None:
+                    _add_vehicle(ls, f"v{i}", leg[0], float(depart))
+        route: list[str] = []
+        travel = 0.0
+        for _ in range(EGO_ROUTE_MAX_LEGS):
+            leg = _random_route(ls, rng, edges, route[-1] if route else None)
+            if leg is None:
+                break
+            route += leg[0] if not route else leg[0][1:]
+            travel += leg[1]
+            if travel >= EGO_ROUTE_MARGIN * (episode_s + history_steps * DT):
+                break
+        if not route:
+            raise InputFileError(
+                "found no route for the ego on the SUMO network; is the network connected?"
+            )
+        _add_vehicle(ls, EGO_ID, route, max(0.0, cfg.warmup_s - history_steps * DT - 1.0))
+        frames: deque[Frame] = deque(maxlen=history_steps + 1)
+        warmup = round(cfg.warmup_s / DT)
+        limit = warmup + round(_MAX_DEPART_DELAY_S / DT)
+        for k in range(limit):
+            frame = self._advance(ls, None)
+            if frame is not None:
+                frames.append(frame)
+            if k + 1 >= warmup and len(frames) == history_steps + 1:
+                ls.vehicle.setLaneChangeMode(EGO_ID, 0)
+                ls.vehicle.setSpeedMode(EGO_ID, 0)
+                return list(frames)
+        raise SimulatorError(
+            f"the ego could not enter the SUMO network within {_MAX_DEPART_DELAY_S:g} s of the "
+            "warm-up (its first lane stayed blocked); lower traffic.sumo.insertion_rate"
+        )
+
+    def step(self, ego: np.ndarray) -> Frame:
+        if self._ls is None:
+            raise SimulatorError("the SUMO simulation is not running; call reset()")
+        frame = self._advance(self._ls, np.asarray(ego, np.float64))
+        if frame is None:
+            raise SimulatorError("the ego left the SUMO simulation; call reset()")
+        return frame
+
+    def close(self) -> None:
+        if self._release is not None:
+            self._release()  # runs once; also runs when the backend is collected unclosed
+        self._release = None
+        self._ls = None
+
+    # --- stepping ---------------------------------------------------------------------------
+    def _advance(self, ls: Any, ego: np.ndarray | None) -> Frame | None:
+        """Move the ego to `ego` (unless None: SUMO drives it), step, read every vehicle.
+        Returns None while the ego is not in the simulation."""
+        if not ls.simulation.isLoaded():
+            # Checked first: libsumo caches its road lookup (convertRoad) on first use, and a
+            # lookup built while no network is loaded would stay empty for the next one.
+            self.close()
+            raise SimulatorError("the SUMO simulation was closed mid-episode; call reset()")
+        try:
+            if ego is not None:
+                length = self._size[0]
+                front = ego[:2] + 0.5 * length * np.array([np.cos(ego[2]), np.sin(ego[2])])
+                front = _on_network(ls, front)
+                angle = 90.0 - np.rad2deg(ego[2])
+                ls.vehicle.moveToXY(EGO_ID, "", -1, float(front[0]), float(front[1]), angle, 2)
+            ls.simulationStep()
+            for vid in ls.simulation.getDepartedIDList():
+                ls.vehicle.subscribe(
+                    vid,
+                    [ls.VAR_POSITION, ls.VAR_ANGLE, ls.VAR_SPEED, ls.VAR_LENGTH, ls.VAR_WIDTH],
+                )
+            results = ls.vehicle.getAllSubscriptionResults()
+        except (ls.TraCIException, ls.FatalTraCIError) as exc:
+            self.close()
+            raise SimulatorError(f"SUMO failed mid-episode ({exc}); call reset()") from None
+        return self._frame(ls, results, ego)
+
+    def _frame(
+        self, ls: Any, results: dict[str, dict[int, Any]], ego: np.ndarray | None
+    ) -> Frame | None:
+        if EGO_ID not in results:
+            return None
+        rows = []
+        names = []
+        for vid, r in results.items():
+            x, y = r[ls.VAR_POSITION]
+            if x < _INVALID or y < _INVALID:
+                continue
+            names.append(vid)
+            rows.append((x, y, r[ls.VAR_ANGLE], r[ls.VAR_SPEED], r[ls.VAR_LENGTH], r[ls.VAR_WIDTH]))
+        state = np.array(rows, np.float64).reshape(-1, 6)
+        heading = sumo_angle_to_heading(state[:, 2])
+        direction = np.stack([np.cos(heading), np.sin(heading)], 1)
+        centre = state[:, :2] - 0.5 * state[:, 4:5] * direction  # SUMO reports the front bumper
+        is_ego = np.array([n == EGO_ID for n in names])
+        k = int(np.flatnonzero(is_ego)[0])
+        self._size = state[k, 4:6].copy()
+        if ego is None:
+            ego = np.array([*centre[k], heading[k], state[k, 3]])
+        others = ~is_ego
+        ids = np.array(
+            [self._ids.setdefault(n, len(self._ids)) for n, o in zip(names, others) if o], np.int64
+        )
+        return Frame(
+            ego=np.asarray(ego, np.float64).copy(),
+            ego_size=self._size.copy(),
+            ids=ids,
+            position=centre[others],
+            heading=heading[others],
+            velocity=state[others, 3:4] * direction[others],
+            size=state[others, 4:6],
+        )
+
+
+def _on_network(ls: Any, xy: np.ndarray) -> np.ndarray:
+    """`xy` (2,), moved onto the nearest lane when it lies beyond that lane's edge.
+
+    SUMO 1.28 crashes (segfault) when a vehicle moved with keepRoute=2 leaves the network
+    while other vehicles refer to it; the ego's SUMO proxy is therefore kept within half a
+    lane width (less 5 cm) of the nearest lane's centre. The env's own state, observation and
+    scores use the true pose."""
+    edge, pos, lane = ls.simulation.convertRoad(float(xy[0]), float(xy[1]), False, VEHICLE_CLASS)
+    centre = np.array(ls.simulation.convert2D(edge, pos, lane))
+    half = 0.5 * ls.lane.getWidth(f"{edge}_{lane}") - 0.05
+    off = xy - centre
+    dist = float(np.hypot(*off))
+    return xy if dist <= half else centre + off * (max(half, 0.0) / dist)
+
+
+def _libsumo() -> Any:
+    try:
+        import libsumo
+    except ImportError:
+        raise MissingDependencyError(
+            "the sumo env backend needs libsumo: pip install libsumo"
+        ) from None
+    return libsumo
+
+
+def _passenger_edges(ls: Any) -> list[str]:
+    """Sorted ids of the normal edges with at least one lane open to passenger cars."""
+    edges = set()
+    for lane in ls.lane.getIDList():
+        if lane.startswith(":"):
+            continue
+        allowed = ls.lane.getAllowed(lane)
+        if VEHICLE_CLASS in allowed or (
+            not allowed and VEHICLE_CLASS not in ls.lane.getDisallowed(lane)
+        ):
+            edges.add(ls.lane.getEdgeID(lane))
+    return sorted(edges)
+
+
+def _random_route(
+    ls: Any, rng: np.random.Generator, edges: list[str], start: str | None = None
+) -> tuple[list[str], float] | None:
+    """SUMO's fastest route between random distinct edges (from `start` if given) and its
+    free-flow travel time (s), or None when no drawn pair is connected."""
+    for _ in range(ROUTE_TRIES):
+        a = start if start is not None else edges[int(rng.integers(len(edges)))]
+        b = edges[int(rng.integers(len(edges)))]
+        if a == b:
+            continue
+        stage = ls.simulation.findRoute(a, b, vType="DEFAULT_VEHTYPE")
+        if stage.edges:
+            return list(stage.edges), float(stage.travelTime)
+    return None
+
+
+def _add_vehicle(ls: Any, vid: str, route: list[str], depart: float) -> None:
+    ls.route.add(f"r_{vid}", route)
+    ls.vehicle.add(
+        vid, f"r_{vid}", depart=f"{round(depart, 1):.1f}", departLane="best", departSpeed="max"
+    )
+
+
+__all__ = ["EGO_ID", "SumoBackend", "SumoEnvConfig"]

@@ -1,0 +1,122 @@
+"""Paired rollouts: statistics, worker-count independence, the `simbench rollout` CLI."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+
+import numpy as np
+import pytest
+
+from simbench.cli import main
+from simbench.env.rollout import (
+    REPORTED,
+    RolloutSpec,
+    bootstrap_ci,
+    episode_seeds,
+    format_table,
+    jsonable,
+    run_rollouts,
+    summarize,
+    variant_config,
+)
+from simbench.errors import ConfigError
+
+TINY = {
+    "road_source": "procedural",
+    "road_params": {"num_blocks": 2},
+    "episode_s": 1.5,
+    "traffic": {"warmup_s": 3.5, "insertion_rate": 1.0},
+    "max_agents": 4,
+    "max_map_elements": 12,
+    "map_rank": 4,
+    "num_modes": 2,
+}
+
+
+def test_variant_names_map_to_env_configs():
+    assert variant_config("observation-iid") == {
+        "map_estimator": "observation",
+        "map_uncertainty": "diag",
+    }
+    assert variant_config("mapper:/runs/m1")["mapper_run"] == "/runs/m1"
+    with pytest.raises(ConfigError, match="unknown map source 'mapper:'"):
+        variant_config("mapper:")
+    with pytest.raises(ConfigError, match="duplicate variants"):
+        RolloutSpec(variants=(("oracle", {}), ("oracle", {})))
+    a, b = episode_seeds(0, 3), episode_seeds(0, 4)
+    assert a != b and a == episode_seeds(0, 3)
+
+
+def test_bootstrap_and_paired_summary():
+    rng = np.random.default_rng(0)
+    lo, hi = bootstrap_ci(np.r_[np.zeros(50), np.ones(50)], rng)
+    assert 0.38 < lo < 0.5 < hi < 0.62
+    spec = RolloutSpec(variants=(("observation-iid", {}), ("observation-lrpd", {})), episodes=40)
+    results = []
+    for e in range(40):
+        base = {m: 0.5 for m in REPORTED}
+        results.append({"variant": "observation-iid", "episode": e, "reason": "time_limit", **base})
+        better = {**base, "score": 0.5 + 0.1 + 0.01 * (e % 3), "collision": float(e % 10 == 0)}
+        results.append(
+            {"variant": "observation-lrpd", "episode": e, "reason": "time_limit", **better}
+        )
+    summary = summarize(results, spec)
+    assert summary["baseline"] == "observation-iid"
+    diff = summary["variants"]["observation-lrpd"]["paired_minus_observation-iid"]["score"]
+    assert diff["mean"] == pytest.approx(0.11, abs=0.005)
+    assert 0.1 <= diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1] <= 0.12
+    col = summary["variants"]["observation-lrpd"]["metrics"]["collision"]
+    assert col["mean"] == pytest.approx(0.1) and col["n"] == 40
+    assert "observation-lrpd" in format_table(summary)
+
+
+def test_rollouts_are_paired_and_identical_for_any_number_of_workers(tmp_path, capsys):
+    sources = ["oracle", "observation-iid"]
+    spec = RolloutSpec(
+        variants=tuple((s, variant_config(s)) for s in sources),
+        env_config={"scenario": "correlated", "forecaster": "constant_velocity", **TINY},
+        episodes=2,
+        seed=5,
+    )
+    one = run_rollouts(spec, workers=1)
+    assert [(r["episode"], r["variant"]) for r in one] == [
+        (0, "oracle"),
+        (0, "observation-iid"),
+        (1, "oracle"),
+        (1, "observation-iid"),
+    ]
+    # Paired: both variants of an episode ran from the same seeds.
+    assert one[0]["env_seed"] == one[1]["env_seed"] != one[2]["env_seed"]
+    out = tmp_path / "roll.json"
+    params = [  # TINY as TOML values
+        'road_source="procedural"',
+        "road_params={num_blocks = 2}",
+        "traffic={warmup_s = 3.5, insertion_rate = 1.0}",
+        "max_agents=4",
+        "max_map_elements=12",
+        "map_rank=4",
+        "num_modes=2",
+    ]
+    argv = ["rollout", "--episodes", "2", "--workers", "2", "--seed", "5", "--episode-s", "1.5"]
+    for s in sources:
+        argv += ["--map-source", s]
+    for p in params:
+        argv += ["--param", p]
+    assert main([*argv, "--json", "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed["variants"]) == set(sources) and printed["episodes"] == 2
+    two = json.loads(out.read_text())["episodes"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert json.dumps(strip(jsonable(one)), sort_keys=True) == json.dumps(
+        strip(two), sort_keys=True
+    )
+    assert multiprocessing.active_children() == []
+
+
+def test_cli_errors_are_one_line(capsys):
+    assert main(["rollout", "--map-source", "psychic", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("simbench: error: unknown map source 'psychic'") and "\n" not in err
+    assert main(["rollout", "--episodes", "0"]) == 2
+    assert "--episodes" in capsys.readouterr().err
