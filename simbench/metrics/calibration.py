@@ -170,13 +170,43 @@ class Metric(ABC):
             )
 
 
-class NLL(Metric):
-    """Mean NLL over elements: {"nll": nats per element, "nll_per_coord": nats per coordinate}."""
+class _MeanMetric(Metric):
+    """An accumulator of the sum of per-element values, reported as their mean."""
 
     def reset(self) -> None:
         self.total = 0.0
         self.elements = 0
+
+    def _add(self, values: torch.Tensor) -> None:
+        """Accumulate the selected per-element values (k,); summed in float64."""
+        self.total += float(values.double().sum())
+        self.elements += values.numel()
+
+    def _mean(self) -> float:
+        """Mean over all accumulated elements; raises `EmptyMetricError` when there are none."""
+        self._require(self.elements)
+        return self.total / self.elements
+
+
+class _PerCoordMetric(_MeanMetric):
+    """A `_MeanMetric` that also counts coordinates (2N per element) for a per-coordinate mean."""
+
+    def reset(self) -> None:
+        super().reset()
         self.coords = 0
+
+    def _add_coords(self, values: torch.Tensor, dim: int) -> None:
+        """Accumulate per-element values (k,) of elements with `dim` = 2N coordinates each."""
+        self._add(values)
+        self.coords += values.numel() * dim
+
+    def _per_coord(self) -> float:
+        self._require(self.elements)
+        return self.total / self.coords
+
+
+class NLL(_PerCoordMetric):
+    """Mean NLL over elements: {"nll": nats per element, "nll_per_coord": nats per coordinate}."""
 
     def update(
         self,
@@ -185,13 +215,10 @@ class NLL(Metric):
         mask: torch.Tensor | None = None,
     ) -> None:
         values = _select(nll(dist, target).detach(), mask, "NLL.update")
-        self.total += float(values.double().sum())
-        self.elements += values.numel()
-        self.coords += values.numel() * dist.dim
+        self._add_coords(values, dist.dim)
 
     def compute(self) -> dict[str, float]:
-        self._require(self.elements)
-        return {"nll": self.total / self.elements, "nll_per_coord": self.total / self.coords}
+        return {"nll": self._mean(), "nll_per_coord": self._per_coord()}
 
 
 class Coverage(Metric):
@@ -224,31 +251,20 @@ class Coverage(Metric):
         }
 
 
-class EnergyScore(Metric):
+class EnergyScore(_MeanMetric):
     """Mean energy score over elements: {"energy_score": m}."""
-
-    def reset(self) -> None:
-        self.total = 0.0
-        self.elements = 0
 
     def update(
         self, samples: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
-        values = _select(energy_score(samples, target).detach(), mask, "EnergyScore.update")
-        self.total += float(values.double().sum())
-        self.elements += values.numel()
+        self._add(_select(energy_score(samples, target).detach(), mask, "EnergyScore.update"))
 
     def compute(self) -> dict[str, float]:
-        self._require(self.elements)
-        return {"energy_score": self.total / self.elements}
+        return {"energy_score": self._mean()}
 
 
-class GaussianKL(Metric):
+class GaussianKL(_MeanMetric):
     """Mean KL(N_true ‖ N_pred) over elements: {"kl": nats per element}."""
-
-    def reset(self) -> None:
-        self.total = 0.0
-        self.elements = 0
 
     def update(
         self,
@@ -259,22 +275,14 @@ class GaussianKL(Metric):
         mask: torch.Tensor | None = None,
     ) -> None:
         kl = gaussian_kl(dist, true_mean, true_cov, true_scale_tril).detach()
-        values = _select(kl, mask, "GaussianKL.update")
-        self.total += float(values.double().sum())
-        self.elements += values.numel()
+        self._add(_select(kl, mask, "GaussianKL.update"))
 
     def compute(self) -> dict[str, float]:
-        self._require(self.elements)
-        return {"kl": self.total / self.elements}
+        return {"kl": self._mean()}
 
 
-class OracleNLL(Metric):
+class OracleNLL(_PerCoordMetric):
     """Mean oracle NLL: {"oracle_nll": nats per element, "oracle_nll_per_coord": per coord}."""
-
-    def reset(self) -> None:
-        self.total = 0.0
-        self.elements = 0
-        self.coords = 0
 
     def update(
         self,
@@ -286,16 +294,10 @@ class OracleNLL(Metric):
     ) -> None:
         values = oracle_nll(target, true_mean, true_cov, true_scale_tril).detach()
         values = _select(values, mask, "OracleNLL.update")
-        self.total += float(values.double().sum())
-        self.elements += values.numel()
-        self.coords += values.numel() * target.shape[-1]
+        self._add_coords(values, target.shape[-1])
 
     def compute(self) -> dict[str, float]:
-        self._require(self.elements)
-        return {
-            "oracle_nll": self.total / self.elements,
-            "oracle_nll_per_coord": self.total / self.coords,
-        }
+        return {"oracle_nll": self._mean(), "oracle_nll_per_coord": self._per_coord()}
 
 
 # ---------------------------------------------------------------------------- helpers

@@ -29,9 +29,12 @@ from typing import ClassVar, Self
 import torch
 
 from simbench.errors import ConfigError, SimbenchError
-from simbench.uncertainty.validation import check_tensor
+from simbench.uncertainty.validation import check_finite, check_tensor
 
 LOG_2PI = math.log(2.0 * math.pi)
+
+#: κ as accepted by the heads: a float or a tensor broadcastable to the batch shape.
+KappaLike = float | torch.Tensor
 
 
 class UnsupportedByHeadError(SimbenchError):
@@ -45,6 +48,8 @@ class PolylineDistribution(ABC):
     """
 
     name: ClassVar[str]
+    #: Floor that ``from_raw`` adds to variances (m²) or scales (m) unless given `floor`.
+    default_floor: ClassVar[float] = 0.0
     mean: torch.Tensor
 
     # ------------------------------------------------------------------ shape helpers
@@ -83,7 +88,6 @@ class PolylineDistribution(ABC):
         """Raw network outputs per element for a polyline of `dim` = 2N coordinates."""
 
     @classmethod
-    @abstractmethod
     def from_raw(
         cls,
         raw: torch.Tensor,
@@ -97,8 +101,20 @@ class PolylineDistribution(ABC):
 
         `rank` and `kappa` are used by ``lrpd`` only (other heads accept and ignore them, so a
         mapper can call every head the same way); `floor` overrides the head's default floor
-        on variances (m²) or scales (m).
+        (``default_floor``) on variances (m²) or scales (m). The layout of the head's own
+        parameters after the mean is documented by its ``_from_params``.
         """
+        raw = cls._split_raw(raw, dim, rank)
+        cls._check_raw(raw)
+        floor = cls.default_floor if floor is None else floor
+        return cls._from_params(raw[..., :dim], raw[..., dim:], rank, kappa, floor)
+
+    @classmethod
+    @abstractmethod
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
+    ) -> Self:
+        """Build from the mean (..., 2N) m and the head's raw parameters (..., num_params − 2N)."""
 
     @classmethod
     def _split_raw(cls, raw: torch.Tensor, dim: int, rank: int) -> torch.Tensor:
@@ -111,6 +127,11 @@ class PolylineDistribution(ABC):
                 f"num_params(dim={dim}, rank={rank}) = {expected}"
             )
         return raw
+
+    @classmethod
+    def _check_raw(cls, raw: torch.Tensor) -> None:
+        """Reject non-finite raw outputs before any transform hides them."""
+        check_finite(cls.name, "raw", raw)
 
     # ------------------------------------------------------------------ density
     @abstractmethod

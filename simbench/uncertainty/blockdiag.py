@@ -13,17 +13,15 @@ from typing import ClassVar, Self
 import torch
 
 from simbench.errors import ConfigError
-from simbench.uncertainty.base import PolylineDistribution
+from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import SCALE_FLOOR, positive
 from simbench.uncertainty.validation import (
+    check_cholesky_values,
     check_dim,
-    check_finite,
-    check_positive,
+    check_mean,
+    check_param,
     check_rank,
-    check_same_kind,
-    check_shape,
-    check_tensor,
 )
 
 
@@ -40,6 +38,7 @@ class BlockDiagGauss(PolylineDistribution):
     """
 
     name: ClassVar[str] = "blockdiag"
+    default_floor: ClassVar[float] = SCALE_FLOOR
     mean: torch.Tensor
     scale_tril: torch.Tensor
     validate: bool = True
@@ -47,15 +46,11 @@ class BlockDiagGauss(PolylineDistribution):
     def __post_init__(self) -> None:
         if not self.validate:
             return
-        check_tensor(self.name, "mean", self.mean)
-        dim = check_dim(self.name, int(self.mean.shape[-1]))
-        check_tensor(self.name, "scale_tril", self.scale_tril, min_ndim=3)
-        check_same_kind(self.name, "mean", self.mean, scale_tril=self.scale_tril)
+        dim = check_mean(self.name, self.mean)
         expected = (*self.mean.shape[:-1], dim // 2, 2, 2)
-        check_shape(self.name, "scale_tril", self.scale_tril, expected, "(..., N, 2, 2)")
-        check_finite(self.name, "mean", self.mean)
-        check_finite(self.name, "scale_tril", self.scale_tril)
-        check_positive(self.name, "scale_tril diagonal", self.scale_tril.diagonal(dim1=-2, dim2=-1))
+        hint = "(..., N, 2, 2)"
+        check_param(self.name, "scale_tril", self.scale_tril, self.mean, expected, hint, min_ndim=3)
+        check_cholesky_values(self.name, self.mean, self.scale_tril)
         if bool((self.scale_tril[..., 0, 1] != 0).any()):
             raise ConfigError(f"{self.name}: scale_tril must be lower triangular ([..., 0, 1] = 0)")
 
@@ -66,29 +61,20 @@ class BlockDiagGauss(PolylineDistribution):
         return dim + 3 * (dim // 2)
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 5N) = [μ (2N), (s_a, c, s_b) per point (N × 3)].
+        """params (..., 3N) = (s_a, c, s_b) per point (N × 3).
 
         a = softplus(s_a) + floor, b = softplus(s_b) + floor (default floor 1e-3 m), c raw (m).
         """
-        raw = cls._split_raw(raw, dim, rank)
-        check_finite(cls.name, "raw", raw)
-        floor = SCALE_FLOOR if floor is None else floor
-        per_point = raw[..., dim:].reshape(*raw.shape[:-1], dim // 2, 3)
+        per_point = params.reshape(*mean.shape[:-1], mean.shape[-1] // 2, 3)
         a = positive(per_point[..., 0], floor)
         c = per_point[..., 1]
         b = positive(per_point[..., 2], floor)
         zero = torch.zeros_like(c)
         tril = torch.stack([a, zero, c, b], dim=-1).reshape(*c.shape, 2, 2)
-        return cls(mean=raw[..., :dim], scale_tril=tril)
+        return cls(mean=mean, scale_tril=tril)
 
     def _abc(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         t = self.scale_tril

@@ -16,9 +16,9 @@ from typing import ClassVar, Self
 
 import torch
 
-from simbench.uncertainty.base import PolylineDistribution, UnsupportedByHeadError
+from simbench.uncertainty.base import KappaLike, PolylineDistribution, UnsupportedByHeadError
 from simbench.uncertainty.heads import HEADS
-from simbench.uncertainty.validation import check_dim, check_finite, check_rank, check_tensor
+from simbench.uncertainty.validation import check_dim, check_finite, check_mean, check_rank
 
 
 @HEADS.register("det")
@@ -37,8 +37,7 @@ class Deterministic(PolylineDistribution):
 
     def __post_init__(self) -> None:
         if self.validate:
-            check_tensor(self.name, "mean", self.mean)
-            check_dim(self.name, int(self.mean.shape[-1]))
+            check_mean(self.name, self.mean)
             check_finite(self.name, "mean", self.mean)
 
     @classmethod
@@ -48,17 +47,15 @@ class Deterministic(PolylineDistribution):
         return dim
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _check_raw(cls, raw: torch.Tensor) -> None:
+        """No check here: raw is the mean, whose finiteness the constructor checks."""
+
+    @classmethod
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 2N) is the mean itself (m); `rank`, `kappa`, `floor` are unused."""
-        return cls(mean=cls._split_raw(raw, dim, rank))
+        """params is empty: raw (..., 2N) is the mean (m); `rank`, `kappa`, `floor` are unused."""
+        return cls(mean=mean)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """−‖x − μ‖₁ (m), shape broadcast(x.shape[:-1], batch); the negative L1 loss."""

@@ -13,16 +13,16 @@ from typing import ClassVar, Self
 import torch
 
 from simbench.errors import ConfigError
-from simbench.uncertainty.base import PolylineDistribution
+from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import SCALE_FLOOR, positive
 from simbench.uncertainty.validation import (
+    check_cholesky_values,
     check_dim,
     check_finite,
-    check_positive,
+    check_mean,
+    check_param,
     check_rank,
-    check_same_kind,
-    check_shape,
     check_tensor,
 )
 
@@ -59,6 +59,7 @@ class FullGauss(PolylineDistribution):
     """
 
     name: ClassVar[str] = "full"
+    default_floor: ClassVar[float] = SCALE_FLOOR
     mean: torch.Tensor
     scale_tril: torch.Tensor
     validate: bool = True
@@ -66,15 +67,11 @@ class FullGauss(PolylineDistribution):
     def __post_init__(self) -> None:
         if not self.validate:
             return
-        check_tensor(self.name, "mean", self.mean)
-        dim = check_dim(self.name, int(self.mean.shape[-1]))
-        check_tensor(self.name, "scale_tril", self.scale_tril, min_ndim=2)
-        check_same_kind(self.name, "mean", self.mean, scale_tril=self.scale_tril)
+        dim = check_mean(self.name, self.mean)
         expected = (*self.mean.shape[:-1], dim, dim)
-        check_shape(self.name, "scale_tril", self.scale_tril, expected, "(..., 2N, 2N)")
-        check_finite(self.name, "mean", self.mean)
-        check_finite(self.name, "scale_tril", self.scale_tril)
-        check_positive(self.name, "scale_tril diagonal", self.scale_tril.diagonal(dim1=-2, dim2=-1))
+        hint = "(..., 2N, 2N)"
+        check_param(self.name, "scale_tril", self.scale_tril, self.mean, expected, hint, min_ndim=2)
+        check_cholesky_values(self.name, self.mean, self.scale_tril)
         if bool((self.scale_tril.triu(1) != 0).any()):
             raise ConfigError(f"{self.name}: scale_tril must be lower triangular")
 
@@ -98,28 +95,19 @@ class FullGauss(PolylineDistribution):
         return dim + dim * (dim + 1) // 2
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 2N + 2N(2N+1)/2) = [μ, lower triangle of S in `torch.tril_indices` order].
+        """params (..., 2N(2N+1)/2) = the lower triangle of S in `torch.tril_indices` order.
 
         Diagonal entries of S are softplus(raw) + floor (default 1e-3 m); the others are raw (m).
         """
-        raw = cls._split_raw(raw, dim, rank)
-        check_finite(cls.name, "raw", raw)
-        floor = SCALE_FLOOR if floor is None else floor
-        rows, cols = torch.tril_indices(dim, dim, device=raw.device)
-        entries = raw[..., dim:]
-        entries = torch.where(rows == cols, positive(entries, floor), entries)
-        tril = raw.new_zeros(*raw.shape[:-1], dim, dim)
+        dim = mean.shape[-1]
+        rows, cols = torch.tril_indices(dim, dim, device=params.device)
+        entries = torch.where(rows == cols, positive(params, floor), params)
+        tril = params.new_zeros(*params.shape[:-1], dim, dim)
         tril[..., rows, cols] = entries
-        return cls(mean=raw[..., :dim], scale_tril=tril)
+        return cls(mean=mean, scale_tril=tril)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """Gaussian log density in nats, shape broadcast(x.shape[:-1], batch)."""

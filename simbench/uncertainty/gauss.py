@@ -11,18 +11,10 @@ from typing import ClassVar, Self
 
 import torch
 
-from simbench.uncertainty.base import PolylineDistribution
+from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import VAR_FLOOR, positive
-from simbench.uncertainty.validation import (
-    check_dim,
-    check_finite,
-    check_positive,
-    check_rank,
-    check_same_kind,
-    check_shape,
-    check_tensor,
-)
+from simbench.uncertainty.validation import check_dim, check_elementwise_positive, check_rank
 
 
 @HEADS.register("iid-gauss")
@@ -37,20 +29,14 @@ class IIDGauss(PolylineDistribution):
     """
 
     name: ClassVar[str] = "iid-gauss"
+    default_floor: ClassVar[float] = VAR_FLOOR
     mean: torch.Tensor
     var: torch.Tensor
     validate: bool = True
 
     def __post_init__(self) -> None:
-        if not self.validate:
-            return
-        check_tensor(self.name, "mean", self.mean)
-        check_dim(self.name, int(self.mean.shape[-1]))
-        check_tensor(self.name, "var", self.var)
-        check_same_kind(self.name, "mean", self.mean, var=self.var)
-        check_shape(self.name, "var", self.var, tuple(self.mean.shape), "mean.shape")
-        check_finite(self.name, "mean", self.mean)
-        check_positive(self.name, "var", self.var)
+        if self.validate:
+            check_elementwise_positive(self.name, "var", self.var, self.mean)
 
     @classmethod
     def num_params(cls, dim: int, rank: int = 0) -> int:
@@ -59,20 +45,11 @@ class IIDGauss(PolylineDistribution):
         return 2 * dim
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 4N) = [μ (2N), s (2N)], D = softplus(s) + floor (default 1e-6 m²)."""
-        raw = cls._split_raw(raw, dim, rank)
-        check_finite(cls.name, "raw", raw)
-        floor = VAR_FLOOR if floor is None else floor
-        return cls(mean=raw[..., :dim], var=positive(raw[..., dim:], floor))
+        """params (..., 2N) = s, D = softplus(s) + floor (default 1e-6 m²)."""
+        return cls(mean=mean, var=positive(params, floor))
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """Gaussian log density in nats, shape broadcast(x.shape[:-1], batch)."""

@@ -15,18 +15,10 @@ from typing import ClassVar, Self
 
 import torch
 
-from simbench.uncertainty.base import PolylineDistribution
+from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import SCALE_FLOOR, positive
-from simbench.uncertainty.validation import (
-    check_dim,
-    check_finite,
-    check_positive,
-    check_rank,
-    check_same_kind,
-    check_shape,
-    check_tensor,
-)
+from simbench.uncertainty.validation import check_dim, check_elementwise_positive, check_rank
 
 LOG_2 = math.log(2.0)
 
@@ -43,20 +35,14 @@ class IIDLaplace(PolylineDistribution):
     """
 
     name: ClassVar[str] = "iid-laplace"
+    default_floor: ClassVar[float] = SCALE_FLOOR
     mean: torch.Tensor
     scale: torch.Tensor
     validate: bool = True
 
     def __post_init__(self) -> None:
-        if not self.validate:
-            return
-        check_tensor(self.name, "mean", self.mean)
-        check_dim(self.name, int(self.mean.shape[-1]))
-        check_tensor(self.name, "scale", self.scale)
-        check_same_kind(self.name, "mean", self.mean, scale=self.scale)
-        check_shape(self.name, "scale", self.scale, tuple(self.mean.shape), "mean.shape")
-        check_finite(self.name, "mean", self.mean)
-        check_positive(self.name, "scale", self.scale)
+        if self.validate:
+            check_elementwise_positive(self.name, "scale", self.scale, self.mean)
 
     @classmethod
     def num_params(cls, dim: int, rank: int = 0) -> int:
@@ -65,20 +51,11 @@ class IIDLaplace(PolylineDistribution):
         return 2 * dim
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 4N) = [μ (2N), s (2N)], b = softplus(s) + floor (default 1e-3 m)."""
-        raw = cls._split_raw(raw, dim, rank)
-        check_finite(cls.name, "raw", raw)
-        floor = SCALE_FLOOR if floor is None else floor
-        return cls(mean=raw[..., :dim], scale=positive(raw[..., dim:], floor))
+        """params (..., 2N) = s, b = softplus(s) + floor (default 1e-3 m)."""
+        return cls(mean=mean, scale=positive(params, floor))
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """Σ_j −log(2 b_j) − |x_j − μ_j| / b_j in nats, shape broadcast with the batch."""

@@ -15,7 +15,7 @@ from typing import ClassVar, Self
 
 import torch
 
-from simbench.uncertainty.base import PolylineDistribution
+from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import VAR_FLOOR, positive, safe_sqrt
 from simbench.uncertainty.validation import (
@@ -23,6 +23,7 @@ from simbench.uncertainty.validation import (
     check_broadcast,
     check_dim,
     check_finite,
+    check_mean,
     check_positive,
     check_rank,
     check_same_kind,
@@ -48,6 +49,7 @@ class LRPDGauss(PolylineDistribution):
     """
 
     name: ClassVar[str] = "lrpd"
+    default_floor: ClassVar[float] = VAR_FLOOR
     mean: torch.Tensor
     diag: torch.Tensor
     factor: torch.Tensor
@@ -60,8 +62,7 @@ class LRPDGauss(PolylineDistribution):
                 kappa = torch.tensor(float(self.kappa), dtype=self.dtype, device=self.device)
                 object.__setattr__(self, "kappa", kappa)
             return
-        check_tensor(self.name, "mean", self.mean)
-        dim = check_dim(self.name, int(self.mean.shape[-1]))
+        dim = check_mean(self.name, self.mean)
         check_tensor(self.name, "diag", self.diag)
         check_tensor(self.name, "factor", self.factor, min_ndim=2)
         check_same_kind(self.name, "mean", self.mean, diag=self.diag, factor=self.factor)
@@ -100,25 +101,17 @@ class LRPDGauss(PolylineDistribution):
         return 2 * dim + dim * rank
 
     @classmethod
-    def from_raw(
-        cls,
-        raw: torch.Tensor,
-        dim: int,
-        *,
-        rank: int = 0,
-        kappa: float | torch.Tensor = 1.0,
-        floor: float | None = None,
+    def _from_params(
+        cls, mean: torch.Tensor, params: torch.Tensor, rank: int, kappa: KappaLike, floor: float
     ) -> Self:
-        """raw (..., 4N + 2N·R) = [μ (2N), s (2N), L (2N·R, row-major)].
+        """params (..., 2N + 2N·R) = [s (2N), L (2N·R, row-major)].
 
         D = softplus(s) + floor (default 1e-6 m²); L is used as is (m).
         """
-        raw = cls._split_raw(raw, dim, rank)
-        check_finite(cls.name, "raw", raw)
-        floor = VAR_FLOOR if floor is None else floor
-        factor = raw[..., 2 * dim :].reshape(*raw.shape[:-1], dim, rank)
-        diag = positive(raw[..., dim : 2 * dim], floor)
-        return cls(mean=raw[..., :dim], diag=diag, factor=factor, kappa=kappa)
+        dim = mean.shape[-1]
+        factor = params[..., dim:].reshape(*params.shape[:-1], dim, rank)
+        diag = positive(params[..., :dim], floor)
+        return cls(mean=mean, diag=diag, factor=factor, kappa=kappa)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """Gaussian log density in nats via Woodbury, shape broadcast(x.shape[:-1], batch)."""

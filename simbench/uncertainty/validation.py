@@ -50,6 +50,44 @@ def check_tensor(head: str, name: str, value: object, min_ndim: int = 1) -> torc
     return value
 
 
+def check_mean(head: str, mean: object) -> int:
+    """Check the mean (..., 2N) of a head: a float tensor with an even last dim; returns 2N."""
+    mean = check_tensor(head, "mean", mean)
+    return check_dim(head, int(mean.shape[-1]))
+
+
+def check_param(
+    head: str,
+    name: str,
+    t: object,
+    mean: torch.Tensor,
+    expected: tuple[int, ...],
+    hint: str,
+    *,
+    min_ndim: int = 1,
+) -> torch.Tensor:
+    """Check a parameter tensor: float, same dtype/device as `mean`, exact shape `expected`."""
+    t = check_tensor(head, name, t, min_ndim=min_ndim)
+    check_same_kind(head, "mean", mean, **{name: t})
+    check_shape(head, name, t, expected, hint)
+    return t
+
+
+def check_elementwise_positive(head: str, name: str, t: torch.Tensor, mean: torch.Tensor) -> None:
+    """Check a mean (..., 2N) and a per-coordinate parameter of its shape that must be > 0."""
+    check_mean(head, mean)
+    t = check_param(head, name, t, mean, tuple(mean.shape), "mean.shape")
+    check_finite(head, "mean", mean)
+    check_positive(head, name, t)
+
+
+def check_cholesky_values(head: str, mean: torch.Tensor, scale_tril: torch.Tensor) -> None:
+    """Check a finite mean and a finite Cholesky factor with a positive diagonal."""
+    check_finite(head, "mean", mean)
+    check_finite(head, "scale_tril", scale_tril)
+    check_positive(head, "scale_tril diagonal", scale_tril.diagonal(dim1=-2, dim2=-1))
+
+
 def check_same_kind(head: str, ref_name: str, ref: torch.Tensor, **others: torch.Tensor) -> None:
     """Check that tensors share dtype and device with `ref`."""
     for name, t in others.items():

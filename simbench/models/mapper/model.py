@@ -233,8 +233,9 @@ class Mapper(nn.Module):
         self.encoder = BevEncoder(cfg)
         self.inst_content = nn.Parameter(torch.randn(q, d) * 0.02)
         self.pt_content = nn.Parameter(torch.randn(n, d) * 0.02)
-        # Initial reference points: instances spread over the BEV, points along a short segment.
-        self.inst_ref = nn.Parameter(torch.rand(q, 2) * 1.6 - 0.8)
+        # Initial reference points (inverse-sigmoid space): instances spread over the central
+        # 80 % of the BEV in each axis, points along a short segment.
+        self.inst_ref = nn.Parameter(_inverse_sigmoid(torch.rand(q, 2) * 0.8 + 0.1))
         self.pt_ref = nn.Parameter(torch.linspace(-0.3, 0.3, n)[:, None].repeat(1, 2))
         self.query_pos = _mlp(d, d, d)
         self.layers = nn.ModuleList(
