@@ -1,0 +1,286 @@
+"""Bench presets: how much data, how large the models, how many episodes.
+
+A preset fixes everything `simbench bench` does except the root seed. Model architectures
+and optimisers start from the repository's configs (``models/mapper-<head>.toml``,
+``models/predictor-<variant>.toml``) with the preset's overrides applied on top, so a preset
+records only what it changes.
+
+- ``quick``: evaluates the reference checkpoints in ``models/reference/quick/`` (trained once
+  by ``simbench bench --preset quick --make-reference``) on small fresh data; ≤ 10 min on 2
+  CPU cores.
+- ``default``: trains every model on CPU-sized data; ≤ 60 min on 2 CPU cores.
+- ``paper``: larger data, the GPU-sized mapper and HiVT-64, the mapper in the loop; unbounded.
+- ``test`` (hidden): a tiny end-to-end run for the test suite, seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from simbench.config import check_choice, check_range
+from simbench.errors import ConfigError
+
+HEADS = ("det", "iid-laplace", "lrpd")
+PREDICTION_VARIANTS = ("gt", "det", "iid-laplace", "lrpd")
+# The predictor config each variant starts from: GT and det maps carry no uncertainty.
+PREDICTOR_CONFIGS = {
+    "gt": "predictor-det",
+    "det": "predictor-det",
+    "iid-laplace": "predictor-iid",
+    "lrpd": "predictor-lrpd",
+}
+# The closed-loop map source of each variant when the mapper is not in the loop: the
+# corruptor's observation reduced to the uncertainty that head can express.
+OBSERVATION_SOURCES = {
+    "gt": "oracle",
+    "det": "observation-det",
+    "iid-laplace": "observation-iid",
+    "lrpd": "observation-lrpd",
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """One bench preset (see the module docstring).
+
+    scenario: the built-in scenario every dataset is made from (``correlated``).
+    train_scenes / val_scenes: scenes of the training and validation datasets (different
+        seeds). sweep_scenes: scenes per length scale of the sweep; sweep_length_scales: ℓ of
+        the along-line noise, metres (all sweep datasets share one seed: same roads and
+        traffic, only the noise differs).
+    scene_s: traffic.sumo.duration_s of every scene (None: the scenario's); num_blocks:
+        road.procedural.num_blocks (None: the scenario's).
+    mapper_model / mapper_train: overrides of the [model] / [train] tables of every mapper;
+        predictor_model / predictor_train: the same for the predictors.
+    episodes: closed-loop episodes per variant; sweep_episodes: per variant and ℓ;
+        episode_s: seconds per episode.
+    planner: overrides of the built-in planner's `PlannerConfig` (e.g. map_samples).
+    loop_map: "mapper" (the trained mapper runs inside the loop) or "observation" (the
+        corruptor's observation with the uncertainty each head can express, see
+        `OBSERVATION_SOURCES`: the mapper is too slow for the budget).
+    reference: "require" (load ``models/reference/<preset>/``, error if missing),
+        "optional" (load it when present, else train).
+    model_seed: the seed every model and the training data use (None: the bench seed). A
+        fixed one lets reference checkpoints serve every bench seed.
+    threads: torch intra-op threads (fixed, so results do not depend on the machine; one
+        thread is also the fastest for these small models on a busy 2-core machine).
+    workers: processes for dataset generation (the bytes do not depend on it).
+    eval_samples: draws per element for the mapper's energy score.
+    budget: the wall-time target, for the report.
+    """
+
+    name: str
+    budget: str
+    train_scenes: int
+    val_scenes: int
+    sweep_scenes: int
+    sweep_length_scales: tuple[float, ...]
+    episodes: int
+    sweep_episodes: int
+    episode_s: float
+    loop_map: Literal["mapper", "observation"]
+    reference: Literal["require", "optional"] = "optional"
+    scenario: str = "correlated"
+    scene_s: float | None = None
+    num_blocks: int | None = None
+    mapper_model: dict[str, Any] = field(default_factory=dict)
+    mapper_train: dict[str, Any] = field(default_factory=dict)
+    predictor_model: dict[str, Any] = field(default_factory=dict)
+    predictor_train: dict[str, Any] = field(default_factory=dict)
+    planner: dict[str, Any] = field(default_factory=dict)
+    model_seed: int | None = None
+    threads: int = 2
+    workers: int = 2
+    eval_samples: int = 16
+    hidden: bool = False
+
+    def __post_init__(self) -> None:
+        check_range(f"preset {self.name}: train_scenes", self.train_scenes, 1, 10**6)
+        check_range(f"preset {self.name}: val_scenes", self.val_scenes, 1, 10**6)
+        check_range(f"preset {self.name}: sweep_scenes", self.sweep_scenes, 1, 10**6)
+        if not self.sweep_length_scales:
+            raise ConfigError(f"preset {self.name}: sweep_length_scales is empty")
+        for ell in self.sweep_length_scales:
+            check_range(f"preset {self.name}: sweep length scale", ell, 0.0, 1e4)
+        check_range(f"preset {self.name}: episodes", self.episodes, 1, 10**6)
+        check_range(f"preset {self.name}: sweep_episodes", self.sweep_episodes, 1, 10**6)
+        check_range(f"preset {self.name}: episode_s", self.episode_s, 1.0, 3600.0)
+        check_choice(f"preset {self.name}: loop_map", self.loop_map, ("mapper", "observation"))
+        check_choice(f"preset {self.name}: reference", self.reference, ("require", "optional"))
+        check_range(f"preset {self.name}: threads", self.threads, 1, 1024)
+        check_range(f"preset {self.name}: workers", self.workers, 1, 1024)
+
+    def models_seed(self, seed: int) -> int:
+        """The seed of the models and their training data for bench seed `seed`."""
+        return seed if self.model_seed is None else self.model_seed
+
+
+# Small models that train on 2 CPU cores in minutes and keep the reference checkpoints small
+# (≈ 0.1 M parameters each). The raster, N and the heads are the repository's.
+_SMALL_MAPPER = {
+    "encoder_channels": [16, 24, 32],
+    "d_model": 32,
+    "num_heads": 4,
+    "num_layers": 2,
+    "dim_feedforward": 64,
+    "num_queries": 40,
+}
+_SMALL_PREDICTOR = {
+    "embed_dim": 32,
+    "num_heads": 4,
+    "temporal_layers": 2,
+    "global_layers": 1,
+    "map_embed_dim": 64,
+    "max_agents": 16,
+}
+
+PRESETS: dict[str, Preset] = {
+    "quick": Preset(
+        name="quick",
+        budget="≤ 10 min on 2 CPU cores (evaluation only; models from models/reference/quick)",
+        train_scenes=12,
+        val_scenes=2,
+        sweep_scenes=1,
+        sweep_length_scales=(0.0, 2.0, 5.0, 10.0, 30.0),
+        episodes=4,
+        sweep_episodes=1,
+        episode_s=10.0,
+        loop_map="observation",
+        reference="require",
+        mapper_model=_SMALL_MAPPER,
+        mapper_train={
+            "epochs": 16,
+            "warmup_steps": 50,
+            "kappa_warmup_epochs": 3.0,
+            "kappa_ramp_epochs": 3.0,
+        },
+        predictor_model=_SMALL_PREDICTOR,
+        predictor_train={"epochs": 12, "warmup_steps": 30},
+        model_seed=0,
+        threads=1,
+    ),
+    "default": Preset(
+        name="default",
+        budget="≤ 60 min on 2 CPU cores",
+        train_scenes=8,
+        val_scenes=3,
+        sweep_scenes=1,
+        sweep_length_scales=(0.0, 2.0, 5.0, 10.0, 30.0),
+        episodes=8,
+        sweep_episodes=2,
+        episode_s=15.0,
+        loop_map="observation",
+        mapper_model=_SMALL_MAPPER,
+        mapper_train={
+            "epochs": 12,
+            "warmup_steps": 40,
+            "kappa_warmup_epochs": 2.0,
+            "kappa_ramp_epochs": 2.0,
+        },
+        predictor_model=_SMALL_PREDICTOR,
+        predictor_train={"epochs": 8, "warmup_steps": 20},
+        threads=1,
+    ),
+    "paper": Preset(
+        name="paper",
+        budget="unbounded (a GPU for the mappers: --device cuda)",
+        train_scenes=400,
+        val_scenes=40,
+        sweep_scenes=10,
+        sweep_length_scales=(0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0),
+        episodes=100,
+        sweep_episodes=20,
+        episode_s=20.0,
+        loop_map="mapper",
+        mapper_model={
+            "encoder_channels": [64, 128, 256],
+            "d_model": 256,
+            "num_heads": 8,
+            "num_layers": 4,
+            "dim_feedforward": 512,
+            "num_queries": 60,
+            "rank": 12,
+            "norm": "batch",
+        },
+        mapper_train={
+            "epochs": 60,
+            "batch_size": 32,
+            "warmup_steps": 300,
+            "kappa_warmup_epochs": 10.0,
+            "kappa_ramp_epochs": 10.0,
+        },
+        predictor_train={"epochs": 30},
+        threads=8,
+        workers=8,
+        eval_samples=32,
+    ),
+    "test": Preset(
+        name="test",
+        budget="seconds (the test suite's tiny preset)",
+        train_scenes=1,
+        val_scenes=1,
+        sweep_scenes=1,
+        sweep_length_scales=(0.0, 10.0),
+        episodes=1,
+        sweep_episodes=1,
+        episode_s=1.5,
+        loop_map="observation",
+        scene_s=7.0,
+        num_blocks=2,
+        mapper_model={
+            "encoder_channels": [4, 8],
+            "d_model": 16,
+            "num_heads": 2,
+            "num_layers": 1,
+            "dim_feedforward": 16,
+            "num_queries": 8,
+            "rank": 2,
+        },
+        mapper_train={
+            "epochs": 1,
+            "batch_size": 2,
+            "warmup_steps": 1,
+            "kappa_warmup_epochs": 0.0,
+            "kappa_ramp_epochs": 0.0,
+        },
+        predictor_model={
+            "embed_dim": 8,
+            "num_heads": 2,
+            "temporal_layers": 1,
+            "global_layers": 1,
+            "map_embed_dim": 8,
+            "max_agents": 4,
+        },
+        predictor_train={"epochs": 1, "batch_size": 4, "warmup_steps": 1},
+        planner={"map_samples": 2},
+        threads=1,
+        workers=1,
+        eval_samples=2,
+        hidden=True,
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset `name`; an unknown name raises `ConfigError` listing the public ones."""
+    if name not in PRESETS:
+        public = ", ".join(n for n, p in PRESETS.items() if not p.hidden)
+        raise ConfigError(f"unknown preset {name!r}; choose one of {public}")
+    return PRESETS[name]
+
+
+def public_presets() -> list[str]:
+    return [n for n, p in PRESETS.items() if not p.hidden]
+
+
+__all__ = [
+    "HEADS",
+    "OBSERVATION_SOURCES",
+    "PREDICTION_VARIANTS",
+    "PREDICTOR_CONFIGS",
+    "PRESETS",
+    "Preset",
+    "get_preset",
+    "public_presets",
+]

@@ -1,0 +1,366 @@
+"""The bench report: ``report.json`` (a fixed schema), ``report.md`` (tables) and PNG plots.
+
+``report.json`` has exactly the keys::
+
+    {"mapping":     {head: {"mAP", "nll", "kl_to_truth", "coverage90"}},
+     "prediction":  {variant: {"minADE6", "minFDE6", "MR"}}, each {"ego": x, "all": y},
+     "closed_loop": {variant: {"collision_rate", "offroad_rate", "score", "episodes"}},
+     "sweep":       [{"length_scale", "oracle_nll", "mapping", "prediction", "closed_loop"}],
+     "preset": str, "seed": int}
+
+heads det, iid-laplace, lrpd; prediction variants gt, det, iid-laplace, lrpd,
+constant_velocity; closed-loop variants gt, det, iid-laplace, lrpd. Numbers are rounded to
+6 significant digits; null only where a metric is undefined (the det head has no density, so
+its NLL, KL and coverage are null). Nothing in it depends on timing or on the machine.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from simbench.bench.closed_loop import BASELINE, SWEEP_VARIANTS
+from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, Preset
+from simbench.errors import DataError
+from simbench.io import atomic_write_bytes, atomic_write_json
+
+REPORT_VERSION = 1
+EVALS = ("mapping", "prediction", "closed_loop", "sweep")
+MAPPING_KEYS = ("mAP", "nll", "kl_to_truth", "coverage90")
+PREDICTION_KEYS = ("minADE6", "minFDE6", "MR")
+CLOSED_LOOP_KEYS = ("collision_rate", "offroad_rate", "score", "episodes")
+REPORT_KEYS = ("mapping", "prediction", "closed_loop", "sweep", "preset", "seed")
+PREDICTION_ROWS = (*PREDICTION_VARIANTS, "constant_velocity")
+
+
+def number(x: Any) -> float | int | None:
+    """`x` rounded to 6 significant digits; None for missing or non-finite values."""
+    if x is None:
+        return None
+    if isinstance(x, bool):
+        return int(x)
+    if isinstance(x, int):
+        return x
+    x = float(x)
+    if not math.isfinite(x):
+        return None
+    return float(f"{x:.6g}")
+
+
+def _mapping_row(r: dict[str, Any]) -> dict[str, Any]:
+    coverage = r.get("coverage") or {}
+    return {
+        "mAP": number(r["mAP"]),
+        "nll": number(r["nll"]),
+        "kl_to_truth": number(r["kl_to_truth"]),
+        "coverage90": number(coverage.get("90")),
+    }
+
+
+def _prediction_row(r: dict[str, Any]) -> dict[str, Any]:
+    # K is in the key (minADE6); constant velocity has one mode, so its min over K modes is
+    # its single-mode error, whatever K its table is keyed with.
+    ade = next(k for k in r if k.startswith("minADE"))
+    fde = next(k for k in r if k.startswith("minFDE"))
+    return {
+        "minADE6": {w: number(r[ade][w]) for w in ("ego", "all")},
+        "minFDE6": {w: number(r[fde][w]) for w in ("ego", "all")},
+        "MR": {w: number(r["MR"][w]) for w in ("ego", "all")},
+    }
+
+
+def _prediction_table(result: dict[str, Any]) -> dict[str, Any]:
+    table = {v: _prediction_row(result[v]) for v in PREDICTION_VARIANTS}
+    table["constant_velocity"] = _prediction_row(result["gt"]["constant_velocity"])
+    return table
+
+
+def _closed_loop_row(r: dict[str, Any]) -> dict[str, Any]:
+    return {k: number(r[k]) for k in CLOSED_LOOP_KEYS}
+
+
+def build_report(evals: dict[str, Any], preset: str, seed: int) -> dict[str, Any]:
+    """The report.json object from the eval stages' outputs (see the module docstring)."""
+    mapping, loop = evals["mapping"], evals["closed_loop"]
+    sweep_loop = {row["length_scale"]: row["variants"] for row in loop["sweep"]}
+    sweep = []
+    for row in evals["sweep"]:
+        ell = row["length_scale"]
+        oracle = [row["mapping"][h]["oracle_nll"] for h in HEADS if h != "det"]
+        sweep.append(
+            {
+                "length_scale": number(ell),
+                "oracle_nll": number(min((o for o in oracle if o is not None), default=None)),
+                "mapping": {h: _mapping_row(row["mapping"][h]) for h in HEADS},
+                "prediction": _prediction_table(row["prediction"]),
+                "closed_loop": {v: _closed_loop_row(r) for v, r in sweep_loop[ell].items()},
+            }
+        )
+    return {
+        "mapping": {h: _mapping_row(mapping[h]) for h in HEADS},
+        "prediction": _prediction_table(evals["prediction"]),
+        "closed_loop": {v: _closed_loop_row(loop["variants"][v]) for v in PREDICTION_VARIANTS},
+        "sweep": sweep,
+        "preset": preset,
+        "seed": int(seed),
+    }
+
+
+def validate_report(report: dict[str, Any]) -> None:
+    """Raise `DataError` unless `report` has exactly the documented schema."""
+
+    def need(cond: bool, what: str) -> None:
+        if not cond:
+            raise DataError(f"report.json schema: {what}")
+
+    def is_num(x: Any, nullable: bool = False) -> bool:
+        return (x is None and nullable) or (
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+        )
+
+    need(tuple(sorted(report)) == tuple(sorted(REPORT_KEYS)), f"top-level keys {sorted(report)}")
+    need(isinstance(report["preset"], str), "preset must be a string")
+    need(isinstance(report["seed"], int), "seed must be an integer")
+    need(sorted(report["mapping"]) == sorted(HEADS), "mapping heads")
+    for h, row in report["mapping"].items():
+        need(sorted(row) == sorted(MAPPING_KEYS), f"mapping.{h} keys")
+        need(is_num(row["mAP"]), f"mapping.{h}.mAP")
+        for k in ("nll", "kl_to_truth", "coverage90"):
+            need(is_num(row[k], nullable=h == "det"), f"mapping.{h}.{k}")
+    need(sorted(report["prediction"]) == sorted(PREDICTION_ROWS), "prediction variants")
+    for v, row in report["prediction"].items():
+        need(sorted(row) == sorted(PREDICTION_KEYS), f"prediction.{v} keys")
+        for k, cell in row.items():
+            need(sorted(cell) == ["all", "ego"], f"prediction.{v}.{k} keys")
+            need(all(is_num(x) for x in cell.values()), f"prediction.{v}.{k} values")
+    need(sorted(report["closed_loop"]) == sorted(PREDICTION_VARIANTS), "closed_loop variants")
+    for v, row in report["closed_loop"].items():
+        need(sorted(row) == sorted(CLOSED_LOOP_KEYS), f"closed_loop.{v} keys")
+        need(all(is_num(x) for x in row.values()), f"closed_loop.{v} values")
+        need(isinstance(row["episodes"], int) and row["episodes"] > 0, f"closed_loop.{v}.episodes")
+    need(isinstance(report["sweep"], list) and report["sweep"], "sweep must be a non-empty list")
+    for row in report["sweep"]:
+        need(is_num(row["length_scale"]), "sweep length_scale")
+
+
+def model_metrics(eval_dir: Path) -> dict[str, dict[str, Any]]:
+    """Validation metrics per reference model name, for the model cards (and "frames")."""
+    mapping = json.loads((eval_dir / "mapping.json").read_text())
+    prediction = _prediction_table(json.loads((eval_dir / "prediction.json").read_text()))
+    out: dict[str, Any] = {"frames": mapping[HEADS[0]]["num_frames"]}
+    for h in HEADS:
+        out[f"mapper-{h}"] = _mapping_row(mapping[h])
+    for v in PREDICTION_VARIANTS:
+        out[f"predictor-{v}"] = prediction[v]
+    return out
+
+
+def load_report(root: Path) -> dict[str, Any]:
+    path = root / "report.json"
+    if not path.is_file():
+        raise DataError(f"no report at {path}")
+    return json.loads(path.read_text())
+
+
+# --- report.md ------------------------------------------------------------------------------
+def _f(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, int):
+        return str(x)
+    return f"{x:.{digits}f}"
+
+
+def _ci(value: float, ci: list[float], digits: int = 3, signed: bool = False) -> str:
+    f = f"+.{digits}f" if signed else f".{digits}f"
+    return f"{value:{f}} [{ci[0]:{f}}, {ci[1]:{f}}]"
+
+
+def markdown(
+    report: dict[str, Any],
+    evals: dict[str, Any],
+    preset: Preset,
+    model_seed: int,
+    references: list[str],
+    data: dict[str, int],
+    plots: dict[str, str],
+) -> str:
+    """The human report: Tables I and II in the paper's manner, closed-loop safety, sweep."""
+    loop = evals["closed_loop"]
+    mapping = evals["mapping"]
+    lines = [
+        f"# simbench bench — preset `{report['preset']}`, seed {report['seed']}",
+        "",
+        f"Budget: {preset.budget}. Models: "
+        + (
+            f"reference checkpoints `models/reference/{preset.name}/` ({', '.join(references)})"
+            if references
+            else "trained in this run"
+        )
+        + f", model seed {model_seed}, torch threads {preset.threads}.",
+        f"Data (scenario `{preset.scenario}`, keyframes): "
+        + ", ".join(f"{k} {v}" for k, v in data.items())
+        + ".",
+        "",
+        "## Table I — online mapping (validation)",
+        "",
+        "mAP over Chamfer thresholds {0.5, 1.0, 1.5} m (MapTR protocol); NLL and KL to the "
+        "truth in nats per element (2N coordinates) on Hungarian-matched predictions; 90 % "
+        "coverage of the Mahalanobis region. The det head has no density: its NLL, KL and "
+        "coverage are undefined (—, null in report.json).",
+        "",
+        "| head | mAP | NLL | KL to truth | coverage 90 % |",
+        "|---|---|---|---|---|",
+    ]
+    for h in HEADS:
+        r = report["mapping"][h]
+        lines.append(
+            f"| {h} | {_f(r['mAP'], 4)} | {_f(r['nll'], 2)} | {_f(r['kl_to_truth'], 2)} "
+            f"| {_f(r['coverage90'])} |"
+        )
+    oracle = [mapping[h]["oracle_nll"] for h in HEADS if mapping[h]["oracle_nll"] is not None]
+    if oracle:
+        lines += ["", f"Oracle NLL (GT under the exact Σ_true, the floor): {min(oracle):.2f}."]
+    lines += [
+        "",
+        "## Table II — motion prediction (validation)",
+        "",
+        "minADE6 / minFDE6 in metres (best of K = 6 modes by FDE), MR = fraction with "
+        "minFDE > 2 m; ego = the ego vehicle, all = every agent. Constant velocity has one "
+        "mode, so its min over modes is its single-mode error.",
+        "",
+        "| variant | minADE6 ego | minFDE6 ego | MR ego | minADE6 all | minFDE6 all | MR all |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for v in PREDICTION_ROWS:
+        r = report["prediction"][v]
+        cells = [_f(r[k][w], 4) for w in ("ego", "all") for k in PREDICTION_KEYS]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    sources = loop["map_sources"]
+    observation = any(s.startswith("observation") for s in sources.values())
+    lines += [
+        "",
+        "## Table III — closed-loop safety",
+        "",
+        f"{report['closed_loop']['gt']['episodes']} episode(s) of {preset.episode_s:g} s per "
+        "variant: SUMO traffic, the built-in planner, every variant on the same episodes "
+        f"(paired; rollout seed {loop['seed']}). Means with 95 % percentile-bootstrap "
+        "intervals over episodes; the composite score is nuPlan-like, in [0, 1]. The last "
+        "columns are the paired differences against iid-laplace.",
+    ]
+    if observation:
+        lines += [
+            "",
+            "**Map source**: the mapper in the loop is too slow for this preset's budget, so "
+            "the variants drive on the corruptor's observation reduced to what each head can "
+            "express (`observation-det`: means only, `observation-iid`: per-coordinate "
+            "variances, `observation-lrpd`: the exact low-rank + diagonal covariance), each "
+            "with its own trained predictor.",
+        ]
+    lines += [
+        "",
+        "| variant | map source | collision rate | off-road rate | score | episodes "
+        "| Δ collision vs iid | Δ score vs iid |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for v in PREDICTION_VARIANTS:
+        r = loop["variants"][v]
+        d = r[f"minus_{BASELINE}"]
+        lines.append(
+            f"| {v} | {sources[v]} | {_ci(r['collision_rate'], r['collision_rate_ci95'])} | "
+            f"{_ci(r['offroad_rate'], r['offroad_rate_ci95'])} | "
+            f"{_ci(r['score'], r['score_ci95'])} | {r['episodes']} | "
+            + " | ".join(
+                _ci(d[k]["mean"], d[k]["ci95"], signed=True) if k in d else "—"
+                for k in ("collision_rate", "score")
+            )
+            + " |"
+        )
+    lines += [
+        "",
+        "## Sweep over the along-line correlation length ℓ",
+        "",
+        f"Mappers and predictors as above (trained at the scenario's ℓ), evaluated on "
+        f"{preset.sweep_scenes} scene(s) per ℓ with the same roads and traffic; closed loop "
+        f"{preset.sweep_episodes} episode(s) per ℓ and variant. ℓ = 0 m is iid noise.",
+        "",
+        "| ℓ (m) | oracle NLL | NLL iid | NLL lrpd | KL iid | KL lrpd | minFDE6 iid | "
+        "minFDE6 lrpd | collision iid | collision lrpd | score iid | score lrpd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in report["sweep"]:
+        m, pr, cl = row["mapping"], row["prediction"], row["closed_loop"]
+        cells = [
+            f"{row['length_scale']:g}",
+            _f(row["oracle_nll"], 2),
+            _f(m["iid-laplace"]["nll"], 2),
+            _f(m["lrpd"]["nll"], 2),
+            _f(m["iid-laplace"]["kl_to_truth"], 2),
+            _f(m["lrpd"]["kl_to_truth"], 2),
+            _f(pr["iid-laplace"]["minFDE6"]["all"]),
+            _f(pr["lrpd"]["minFDE6"]["all"]),
+            *(_f(cl[v]["collision_rate"], 2) for v in SWEEP_VARIANTS),
+            *(_f(cl[v]["score"]) for v in SWEEP_VARIANTS),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## Figures", ""]
+    for title, file in plots.items():
+        lines += [f"**{title}**", "", f"![{title}]({file})", ""]
+    lines += [
+        "## Files",
+        "",
+        "`report.json` holds the numbers above (schema in docs/bench.md); the eval stages' "
+        "full outputs (per-class AP, oracle NLL, energy score, per-variant reasons of episode "
+        "ends, …) are in `../eval/`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_report(
+    work: Path,
+    *,
+    preset: Preset,
+    seed: int,
+    model_seed: int,
+    evals: dict[str, Path],
+    mappers: dict[str, Path],
+    val: Path,
+    references: list[str],
+) -> dict[str, Any]:
+    """Write report.json, report.md and the plots into the new directory `work`."""
+    from simbench.bench import plots
+    from simbench.data.reader import open_dataset
+
+    work.mkdir(parents=True)
+    loaded = {k: json.loads(p.read_text()) for k, p in evals.items()}
+    report = build_report(loaded, preset.name, seed)
+    validate_report(report)
+    atomic_write_json(work / "report.json", report)
+    files = plots.write_plots(work, report, loaded, mappers, open_dataset(val), seed)
+    data = {m.parent.name: n for m, n in _keyframes(val.parent).items()}
+    text = markdown(report, loaded, preset, model_seed, references, data, files)
+    atomic_write_bytes(work / "report.md", text.encode())
+    return report
+
+
+def _keyframes(data_root: Path) -> dict[Path, int]:
+    out = {}
+    for manifest in sorted(data_root.glob("*/manifest.json")):
+        out[manifest] = int(json.loads(manifest.read_text())["totals"]["keyframes"])
+    return out
+
+
+__all__ = [
+    "EVALS",
+    "REPORT_KEYS",
+    "build_report",
+    "load_report",
+    "markdown",
+    "model_metrics",
+    "number",
+    "validate_report",
+    "write_report",
+]
