@@ -102,6 +102,7 @@ def test_default_config_is_a_plain_dict_of_the_id_defaults():
         ({"max_agents": 0}, "max_agents"),
         ({"map_estimator": "psychic"}, "map_estimator"),
         ({"mapper_run": "/tmp/x"}, "mapper_run is only used with map_estimator"),
+        ({"min_score": 0.5}, "min_score is only used with map_estimator"),
         ({"forecaster": "predictor"}, "needs predictor_run"),
         ({"road_params": {"num_blocks": 2}, "road_source": None}, "road_params needs"),
         ({"horizon_s": 0.25}, "whole number"),

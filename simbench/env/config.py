@@ -20,6 +20,7 @@ from simbench.env.kinematics import BicycleModel
 from simbench.errors import ConfigError
 
 MAP_ESTIMATORS = ("oracle", "observation", "mapper")
+DEFAULT_MIN_SCORE = 0.3
 MAP_UNCERTAINTY = ("full", "diag", "none")
 FORECASTERS = ("oracle", "constant_velocity", "predictor")
 STEP_S = 0.1
@@ -78,7 +79,8 @@ class ClosedLoopConfig:
     map_uncertainty: what reaches the observation of the estimate's uncertainty: "full"
         (low-rank + diagonal), "diag" (the diagonal only) or "none" (means only).
     mapper_run: a trained mapper run directory (map_estimator = "mapper" only).
-    min_score: mapper queries scoring below this are dropped.
+    min_score: mapper queries scoring below this are dropped (map_estimator = "mapper" only;
+        default 0.3).
     forecaster: "oracle" (constant velocity of the true states), "constant_velocity" (from
         the last two history positions) or "predictor" (a trained predictor, `predictor_run`).
     predictor_run: a finished predictor run directory (forecaster = "predictor" only).
@@ -105,7 +107,7 @@ class ClosedLoopConfig:
     map_estimator: str = "observation"
     map_uncertainty: str = "full"
     mapper_run: str | None = None
-    min_score: float = 0.3
+    min_score: float | None = None
     forecaster: str = "constant_velocity"
     predictor_run: str | None = None
     include_agent_states: bool = False
@@ -131,7 +133,13 @@ class ClosedLoopConfig:
         check_range("map_rank", self.map_rank, 1, 256)
         check_range("num_modes", self.num_modes, 1, 64)
         check_range("agent_radius_m", self.agent_radius_m, 0.0, 1000.0, lo_open=True)
-        check_range("min_score", self.min_score, 0.0, 1.0)
+        if self.min_score is not None:
+            check_range("min_score", self.min_score, 0.0, 1.0)
+            if self.map_estimator != "mapper":
+                raise ConfigError(
+                    f"min_score is only used with map_estimator = 'mapper' "
+                    f"(got {self.map_estimator!r})"
+                )
         check_choice("map_estimator", self.map_estimator, MAP_ESTIMATORS)
         check_choice("map_uncertainty", self.map_uncertainty, MAP_UNCERTAINTY)
         check_choice("forecaster", self.forecaster, FORECASTERS)

@@ -16,8 +16,8 @@ ground truth the ego gets besides the lane's speed limit. If the ego strays more
 the route, a new one is planned from where it is.
 
 Episode end: terminated on a collision, on the ego's centre leaving the drivable area (both
-switchable), or at the end of a dead-end lane ("end_of_road": within half a length of its
-end, or standing within 20 m of it); truncated after `episode_s`.
+switchable), or at the end of a dead-end lane ("end_of_road": when the next step would take
+its front past the lane's end, or standing within 20 m of it); truncated after `episode_s`.
 `step` after the end raises `EpisodeStateError`; `reset` starts a new episode.
 
 Seeds: ``reset(seed=s)`` spawns independent road, traffic and noise seeds from
@@ -230,10 +230,10 @@ class ClosedLoopEnv(gym.Env):
         elif cfg.terminate_on_offroad and not self._road.on_road(ego[:2]):
             reason = "offroad"
         elif lane.dead_end and (
-            lane.remaining < 0.5 * self._ego_size[0]
+            lane.remaining < 0.5 * self._ego_size[0] + ego[3] * DT
             or (lane.remaining < END_OF_ROAD_M and ego[3] < END_OF_ROAD_SPEED)
         ):
-            reason = "end_of_road"
+            reason = "end_of_road"  # before the next step would take the front past the end
         terminated = bool(reason)
         truncated = not terminated and self._steps >= cfg.max_steps
         w = cfg.reward

@@ -33,7 +33,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from simbench.env.config import ClosedLoopConfig
+from simbench.env.config import DEFAULT_MIN_SCORE, ClosedLoopConfig
 from simbench.errors import ConfigError
 from simbench.models.predictor.data import MapEstimate
 from simbench.perception.config import NoiseConfig
@@ -229,7 +229,8 @@ class MapperMap(MapEstimator):
     ) -> MapEstimator:
         if not config.mapper_run:
             raise ConfigError("map_estimator = 'mapper' needs mapper_run")
-        return cls(config.mapper_run, bev, num_points, config.min_score)
+        min_score = DEFAULT_MIN_SCORE if config.min_score is None else config.min_score
+        return cls(config.mapper_run, bev, num_points, min_score)
 
     def estimate(self, patch: MapPatch, obs: Observation | None, rank: int) -> MapEstimate:
         from simbench.perception.raster import rasterize

@@ -31,8 +31,9 @@ Each call:
    x = μ + √D ⊙ z₁ + L z₂ (low-rank + diagonal where the estimate has a factor, the diagonal
    alone otherwise, D = diag(marginal) − rowsum(L²)); a candidate leaves the road in a sample
    when one of its covering discs (+ margin) touches a sampled boundary segment; the risk is
-   the fraction of samples in which it does. Boundary segments that cannot be reached even
-   at 4σ are pruned first.
+   the mean over samples of 1 − t/T, t the first such time (so leaving sooner is worse, and
+   where leaving is unavoidable — a dead end — braking still helps). Boundary segments that
+   cannot be reached even at 4σ are pruned first.
 5. **Cost** = w_col·collision + w_road·departure + w_prog·(1 − progress) + w_comf·comfort +
    w_off·|offset| / 1 m + w_switch·([offset ≠ previous] + [speed ≠ previous]), progress =
    distance along the reference / (target speed · horizon), comfort = peak lateral
@@ -706,7 +707,8 @@ def departure_risk(
     samples: int,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Fraction (C,) of map samples in which a candidate's discs touch a sampled boundary."""
+    """Departure risk (C,) in [0, 1]: over map samples, the mean of 1 − t/T for the first time
+    t at which a candidate's discs touch a sampled boundary (0 where they never do)."""
     c = len(paths)
     keep = classes == MapClass.BOUNDARY
     if not keep.any():
@@ -729,18 +731,22 @@ def departure_risk(
     live = d_mean < threshold + 4.0 * seg_sigma + 0.5
     if not live.any():
         return np.zeros(c)
+    steps = sub.shape[1]
     if not std.any():  # a deterministic map: one "sample", the mean
-        hit = _point_segment_distance(ego[:, None], a[live][None], b[live][None]) < threshold
-        return hit.reshape(c, -1).any(1).astype(np.float64)
-    el, seg = np.nonzero(live)
-    rank = lowrank.shape[-1]
-    z1 = rng.standard_normal((samples, *mean.shape))
-    z2 = rng.standard_normal((samples, len(mean), rank))
-    x = mean + np.sqrt(diag) * z1 + np.einsum("bnkr,sbr->sbnk", lowrank, z2)  # (S, B, N, 2)
-    sa, sb = x[:, el, seg], x[:, el, seg + 1]  # (S, G, 2)
-    dist = _point_segment_distance(ego[None, :, None], sa[:, None], sb[:, None])  # (S, P, G)
-    hit = (dist < threshold).reshape(samples, c, -1).any(-1)  # (S, C)
-    return hit.mean(0)
+        dist = _point_segment_distance(ego[:, None], a[live][None], b[live][None])[None]
+    else:
+        el, seg = np.nonzero(live)
+        rank = lowrank.shape[-1]
+        z1 = rng.standard_normal((samples, *mean.shape))
+        z2 = rng.standard_normal((samples, len(mean), rank))
+        x = mean + np.sqrt(diag) * z1 + np.einsum("bnkr,sbr->sbnk", lowrank, z2)  # (S, B, N, 2)
+        sa, sb = x[:, el, seg], x[:, el, seg + 1]  # (S, G, 2)
+        dist = _point_segment_distance(ego[None, :, None], sa[:, None], sb[:, None])  # (S, P, G)
+    hit = (dist < threshold).reshape(len(dist), c, steps, -1).any(-1)  # (S, C, T')
+    # Weighted by how early the road is left: 1 at once, → 0 at the horizon, so that where
+    # leaving is unavoidable (a dead end ahead) braking still lowers the risk.
+    first = hit.argmax(-1)
+    return np.where(hit.any(-1), 1.0 - first / steps, 0.0).mean(0)
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -2,16 +2,17 @@
 
 Episode start: SUMO loads the road build's network, gets randomTrips-style demand (Poisson
 departures of `insertion_rate` vehicles per second over the warm-up and the episode, random
-routed trips, as the `sumo` traffic backend) and an ego vehicle ``"ego"`` on the longest of
-`ego_route_tries` random routes, departing so that SUMO has driven it for the history window
-when the warm-up ends. From then on SUMO never moves the ego: every step places it with
-``libsumo.vehicle.moveToXY(..., keepRoute=2)`` (exact position, mapped to the closest lane of
-the whole network, its route extended or replaced as it goes), so the other vehicles see it on
-their lanes, follow it, yield to it and react to its speed (SUMO derives the ego's speed from
-the distance it was moved). Where the ego's front bumper is beyond the edge of every lane,
-SUMO is given the nearest point on the nearest lane instead: SUMO 1.28 segfaults when a
-vehicle moved this way leaves the network with traffic around (`_on_network`). SUMO's own
-collision handling is off (``--collision.action none``); the env scores collisions itself.
+routed trips, as the `sumo` traffic backend) and an ego vehicle ``"ego"`` on random routes
+chained to `EGO_ROUTE_MARGIN` times the episode's free-flow time, departing so that SUMO has
+driven it through the history window when the warm-up ends. From then on SUMO never moves the
+ego: every step places it with ``libsumo.vehicle.moveToXY(..., keepRoute=2)`` (exact position,
+mapped to the closest lane of the whole network, its route extended or replaced as it goes),
+so the other vehicles see it on their lanes, follow it, yield to it and react to its speed
+(SUMO derives the ego's speed from the distance it was moved). Where the ego's front bumper is
+beyond the edge of every lane, SUMO is given the nearest point on the nearest lane instead:
+SUMO 1.28 segfaults when a vehicle moved this way leaves the network with traffic around
+(`_on_network`). SUMO's own collision handling is off (``--collision.action none``); the env
+scores collisions itself.
 
 libsumo runs one simulation per process (a C++ singleton). A backend holds it from `start`
 until `close` (or the next `start`); starting while another simulation is loaded in the process
