@@ -62,7 +62,13 @@ def test_bootstrap_and_paired_summary():
             {"variant": "observation-lrpd", "episode": e, "reason": "time_limit", **better}
         )
     summary = summarize(results, spec)
-    assert summary["baseline"] == "observation-iid"
+    assert summary["baseline"] == "observation-iid" and summary["failed_episodes"] == {}
+    # A simulator failure in one variant drops that episode from every variant.
+    failed = [{"variant": "observation-lrpd", "episode": 40, "failed": "SUMO died"}]
+    failed.append({"variant": "observation-iid", "episode": 40, "reason": "time_limit", **base})
+    dropped = summarize(results + failed, RolloutSpec(variants=spec.variants, episodes=41))
+    assert dropped["failed_episodes"] == {"40": "observation-lrpd: SUMO died"}
+    assert dropped["variants"]["observation-iid"]["metrics"]["score"]["n"] == 40
     diff = summary["variants"]["observation-lrpd"]["paired_minus_observation-iid"]["score"]
     assert diff["mean"] == pytest.approx(0.11, abs=0.005)
     assert 0.1 <= diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1] <= 0.12

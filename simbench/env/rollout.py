@@ -10,7 +10,9 @@ with one BLAS/torch thread, so every episode's result is the same for any number
 Summaries: per variant and metric the mean and a 95 % percentile-bootstrap interval over
 episodes (2000 resamples, seeded by the root seed), and the paired differences against the
 baseline variant (``observation-iid`` when present, else the first) with their own bootstrap
-intervals over the per-episode differences.
+intervals over the per-episode differences. An episode whose simulator failed
+(`SimulatorError`) in any variant is recorded with the error and left out of every variant,
+so the comparison stays paired; ``failed_episodes`` lists them.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from simbench.config import check_range
-from simbench.errors import ConfigError
+from simbench.env.backend import SimulatorError
+from simbench.errors import ConfigError, SimbenchError
 
 BOOTSTRAP_RESAMPLES = 2000
 REPORTED = (
@@ -147,6 +150,7 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
             env = _ENVS[key] = gym.make(spec.env_id, config=spec.config_of(v))
         planner = LanePlanner.for_env(env, spec.planner, np.random.default_rng(planner_seed))
         start = time.perf_counter()
+        row: dict[str, Any] = {"variant": name, "episode": episode, "env_seed": env_seed}
         try:
             obs, _ = env.reset(seed=env_seed)
             done = False
@@ -154,18 +158,15 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
             while not done:
                 obs, _, terminated, truncated, info = env.step(planner.act(obs))
                 done = terminated or truncated
+            row.update(info["episode"])
+        except SimulatorError as exc:  # the simulator failed: recorded, the run goes on
+            row["failed"] = str(exc)
+        except SimbenchError as exc:  # say which episode, so that it can be replayed
+            raise type(exc)(f"episode {episode} (env seed {env_seed}), {name}: {exc}") from None
         finally:
             env.close()  # frees libsumo for the next variant
-        summary = dict(info["episode"])
-        out.append(
-            {
-                "variant": name,
-                "episode": episode,
-                "env_seed": env_seed,
-                "wall_s": time.perf_counter() - start,
-                **summary,
-            }
-        )
+        row["wall_s"] = time.perf_counter() - start
+        out.append(row)
     return out
 
 
@@ -241,7 +242,11 @@ def summarize(
     names = [n for n, _ in spec.variants]
     if baseline is None:
         baseline = "observation-iid" if "observation-iid" in names else names[0]
-    table = {n: {r["episode"]: r for r in results if r["variant"] == n} for n in names}
+    failed = {r["episode"]: f"{r['variant']}: {r['failed']}" for r in results if "failed" in r}
+    table = {
+        n: {r["episode"]: r for r in results if r["variant"] == n and r["episode"] not in failed}
+        for n in names
+    }
     out: dict[str, Any] = {}
     for name in names:
         rows = table[name]
@@ -271,7 +276,11 @@ def summarize(
             "reasons": dict(sorted(Counter(r["reason"] for r in rows.values()).items())),
             f"paired_minus_{baseline}": paired,
         }
-    return {"baseline": baseline, "variants": out}
+    return {
+        "baseline": baseline,
+        "variants": out,
+        "failed_episodes": {str(e): msg for e, msg in sorted(failed.items())},
+    }
 
 
 def format_table(

@@ -308,8 +308,12 @@ def _on_network(ls: Any, xy: np.ndarray) -> np.ndarray:
     lane width (less 5 cm) of the nearest lane's centre. The env's own state, observation and
     scores use the true pose."""
     edge, pos, lane = ls.simulation.convertRoad(float(xy[0]), float(xy[1]), False, VEHICLE_CLASS)
+    lane_id = f"{edge}_{lane}"
+    # convertRoad may return a position a rounding error past the lane's end, which
+    # convert2D rejects ("Position on lane invalid").
+    pos = min(max(pos, 0.0), ls.lane.getLength(lane_id))
     centre = np.array(ls.simulation.convert2D(edge, pos, lane))
-    half = 0.5 * ls.lane.getWidth(f"{edge}_{lane}") - 0.05
+    half = 0.5 * ls.lane.getWidth(lane_id) - 0.05
     off = xy - centre
     dist = float(np.hypot(*off))
     return xy if dist <= half else centre + off * (max(half, 0.0) / dist)
