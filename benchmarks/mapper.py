@@ -1,8 +1,8 @@
 """Benchmark: the default mapper's inference latency, size and training throughput on CPU.
 
-- ``infer_ms_per_frame_1thread``: median wall time of one forward pass on a single frame
+- ``infer_ms_per_frame``: median wall time of one forward pass on a single frame
   (B = 1, the (5, 200, 100) raster) with ``torch.set_num_threads(1)``, in milliseconds;
-- ``infer_cpu_ms_per_frame_1thread``: the same pass's median CPU time of the calling thread
+- ``infer_cpu_ms_per_frame``: the same pass's median CPU time of the calling thread
   (equal to the wall time on an idle machine, and unaffected by other processes);
 - ``params``: number of parameters;
 - ``train_frames_per_s``: frames per second of full training steps (forward, Hungarian
@@ -114,8 +114,8 @@ def main() -> None:
     print(
         json.dumps(
             {
-                "infer_ms_per_frame_1thread": round(infer_ms, 3),
-                "infer_cpu_ms_per_frame_1thread": round(infer_cpu_ms, 3),
+                "infer_ms_per_frame": round(infer_ms, 3),
+                "infer_cpu_ms_per_frame": round(infer_cpu_ms, 3),
                 "params": count_parameters(model),
                 "train_frames_per_s": round(frames_per_s, 2),
                 "train_frames_per_cpu_s": round(frames_per_cpu_s, 2),

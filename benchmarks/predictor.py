@@ -8,7 +8,7 @@
   least;
 - ``params``: number of parameters;
 - ``train_scenes_per_s``: keyframes per second of full training steps (forward, loss,
-  backward, AdamW) at the config's batch size with ``--train-threads`` threads (default 2), on
+  backward, AdamW) at the config's batch size with ``--train-threads`` threads (default 1), on
   synthetic keyframes like the ``correlated`` preset's (6 agents, 40 elements) or, with
   ``--data DIR [--maps gt|EXPORT]``, on the first keyframes of a dataset;
   ``train_scenes_per_cpu_s`` the same per CPU second of the process (all its threads);
@@ -121,7 +121,7 @@ def main() -> None:
     parser.add_argument("--elements", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=50, help="timed forward passes")
     parser.add_argument("--train-steps", type=int, default=8)
-    parser.add_argument("--train-threads", type=int, default=2)
+    parser.add_argument("--train-threads", type=int, default=1)
     args = parser.parse_args()
 
     cfg = load_predictor_config(args.config)

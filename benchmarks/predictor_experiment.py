@@ -33,14 +33,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
-import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from _experiment import run, spread, write_config
 
 from simbench.cli_args import parse_param
 
@@ -60,36 +57,6 @@ LABELS = {
     "lrpd": "LRPD, FiLM",
 }
 METRICS = ("minADE6", "minFDE6", "MR")
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    return repr(v)
-
-
-def write_config(src: Path, dst: Path, model: dict[str, Any], epochs: int | None) -> None:
-    """`src` with [model] keys replaced by `model`, train.epochs by `epochs`, one thread."""
-    data = tomllib.loads(src.read_text())
-    data.setdefault("model", {}).update(model)
-    data.setdefault("train", {})["num_threads"] = 1
-    if epochs is not None:
-        data["train"]["epochs"] = epochs
-    lines = [f"# {src.name} with the experiment's overrides"]
-    for table, values in data.items():
-        lines.append(f"[{table}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
-    dst.write_text("\n".join(lines) + "\n")
-
-
-def run(cmd: list[str]) -> str:
-    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
-    done = subprocess.run(cmd, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise SystemExit(f"failed ({done.returncode}): {' '.join(cmd)}\n{done.stderr[-2000:]}")
-    return done.stdout
 
 
 def one_run(job: dict[str, Any]) -> dict[str, Any]:
@@ -114,12 +81,7 @@ def summarise(results: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
         row: dict[str, Any] = {"seeds": len(runs)}
         for key in METRICS:
             for who in ("ego", "all"):
-                vals = np.array([r[key][who] for r in runs])
-                row[f"{key}/{who}"] = {
-                    "mean": float(vals.mean()),
-                    "std": float(vals.std(ddof=1)) if len(vals) > 1 else 0.0,
-                    "values": vals.tolist(),
-                }
+                row[f"{key}/{who}"] = spread([r[key][who] for r in runs])
         table[variant] = row
     first = next(iter(results.values()))[0]
     cv = first["constant_velocity"]
@@ -182,7 +144,8 @@ def main() -> None:
                 skipped.append(variant)
                 continue
         cfg = out / "configs" / f"{variant}.toml"
-        write_config(ROOT / "models" / config, cfg, overrides, args.epochs)
+        train = {} if args.epochs is None else {"epochs": args.epochs}
+        write_config(ROOT / "models" / config, cfg, {"model": overrides, "train": train})
         for seed in seeds:
             jobs.append(
                 {

@@ -41,6 +41,7 @@ def first_run(tmp_path_factory):
 def test_report_schema_and_content(first_run) -> None:
     root, result = first_run
     report_dir = root / "out" / "report"
+    assert not (root / "out" / ".work").exists()  # nothing half-done is left behind
     report = json.loads((report_dir / "report.json").read_text())
     assert report == result.report
     validate_report(report)

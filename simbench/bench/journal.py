@@ -128,6 +128,12 @@ class StageJournal:
         self.stages[name] = {"sha256": digest, "output": output, "summary": summary}
         self._write()
 
+    def tidy(self) -> None:
+        """Remove the work directory once no stage has anything left in it."""
+        work = self.root / WORK_DIR
+        if work.is_dir() and not any(work.iterdir()):
+            work.rmdir()
+
     def _write(self) -> None:
         atomic_write_json(
             self.root / JOURNAL_NAME,

@@ -122,6 +122,8 @@ def plot_sweep_safety(loop: dict[str, Any], out: Path) -> None:
                 capsize=3,
                 label=v,
             )
+        if key == "collision_rate":
+            ax.set_ylim(-0.02, 1.02)  # a rate: keep the whole [0, 1] in view
         ax.legend(fontsize=8)
     n = rows[0]["variants"][SWEEP_VARIANTS[0]]["episodes"]
     fig.suptitle(f"Closed-loop safety against ℓ ({n} episode(s) per point, 95 % CI)", fontsize=10)

@@ -67,7 +67,7 @@ class Preset:
         thread is also the fastest for these small models on a busy 2-core machine).
     workers: processes for dataset generation (the bytes do not depend on it).
     eval_samples: draws per element for the mapper's energy score.
-    budget: the wall-time target, for the report.
+    budget: the wall-time target, for the report; note: a caveat the report prints.
     """
 
     name: str
@@ -93,6 +93,7 @@ class Preset:
     threads: int = 2
     workers: int = 2
     eval_samples: int = 16
+    note: str = ""
     hidden: bool = False
 
     def __post_init__(self) -> None:
@@ -126,6 +127,10 @@ _SMALL_MAPPER = {
     "dim_feedforward": 64,
     "num_queries": 40,
 }
+_SMALL_NOTE = (
+    "The models are small and briefly trained on CPU: compare the heads with each other, not "
+    "with the paper's absolute numbers (preset `paper` trains at scale)."
+)
 _SMALL_PREDICTOR = {
     "embed_dim": 32,
     "num_heads": 4,
@@ -158,12 +163,13 @@ PRESETS: dict[str, Preset] = {
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 12, "warmup_steps": 30},
         model_seed=0,
+        note=_SMALL_NOTE,
         threads=1,
     ),
     "default": Preset(
         name="default",
         budget="≤ 60 min on 2 CPU cores",
-        train_scenes=8,
+        train_scenes=10,
         val_scenes=3,
         sweep_scenes=1,
         sweep_length_scales=(0.0, 2.0, 5.0, 10.0, 30.0),
@@ -173,13 +179,14 @@ PRESETS: dict[str, Preset] = {
         loop_map="observation",
         mapper_model=_SMALL_MAPPER,
         mapper_train={
-            "epochs": 12,
-            "warmup_steps": 40,
-            "kappa_warmup_epochs": 2.0,
-            "kappa_ramp_epochs": 2.0,
+            "epochs": 16,
+            "warmup_steps": 50,
+            "kappa_warmup_epochs": 3.0,
+            "kappa_ramp_epochs": 3.0,
         },
         predictor_model=_SMALL_PREDICTOR,
-        predictor_train={"epochs": 8, "warmup_steps": 20},
+        predictor_train={"epochs": 10, "warmup_steps": 30},
+        note=_SMALL_NOTE,
         threads=1,
     ),
     "paper": Preset(
@@ -254,6 +261,7 @@ PRESETS: dict[str, Preset] = {
         },
         predictor_train={"epochs": 1, "batch_size": 4, "warmup_steps": 1},
         planner={"map_samples": 2},
+        note=_SMALL_NOTE,
         threads=1,
         workers=1,
         eval_samples=2,

@@ -148,6 +148,7 @@ def write_reference(
     dest = root / preset / name
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{name}."))
+    tmp.chmod(0o755)  # mkdtemp's 0700 would carry into the repository
     try:
         for file in RUN_FILES[model_kind(name)]:
             shutil.copyfile(run / file, tmp / file)

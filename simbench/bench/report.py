@@ -203,6 +203,10 @@ def markdown(
         f"Data (scenario `{preset.scenario}`, keyframes): "
         + ", ".join(f"{k} {v}" for k, v in data.items())
         + ".",
+    ]
+    if preset.note:
+        lines += ["", preset.note]
+    lines += [
         "",
         "## Table I — online mapping (validation)",
         "",

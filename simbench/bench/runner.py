@@ -474,6 +474,7 @@ def _run_stages(
         summary["seconds"] = round(time.perf_counter() - tic, 1)
         journal.finish(name, digest, stage.output, summary)
         result.ran.append(name)
+    journal.tidy()
 
 
 def _write_references(plan: BenchPlan, root: Path, seed: int) -> list[Path]:

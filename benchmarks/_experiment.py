@@ -1,0 +1,61 @@
+"""Shared pieces of the experiment scripts: derived TOML configs and logged subprocess runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def _table_lines(name: str, values: dict[str, Any]) -> list[str]:
+    scalars = {k: v for k, v in values.items() if not isinstance(v, dict)}
+    lines = [f"[{name}]"] + [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
+    for k, v in values.items():
+        if isinstance(v, dict):
+            lines += _table_lines(f"{name}.{k}", v)
+    return lines
+
+
+def write_config(src: Path, dst: Path, overrides: dict[str, dict[str, Any]]) -> None:
+    """`src` with `overrides[table][key]` replaced and one torch thread for training."""
+    data = tomllib.loads(src.read_text())
+    for table, values in overrides.items():
+        data.setdefault(table, {}).update(values)
+    data.setdefault("train", {})["num_threads"] = 1
+    lines = [f"# {src.name} with the experiment's overrides"]
+    for table, values in data.items():
+        lines += _table_lines(table, values)
+    dst.write_text("\n".join(lines) + "\n")
+
+
+def run(cmd: list[str]) -> str:
+    """Run `cmd` (echoed to stderr); its stdout, or exit with its stderr's tail on failure."""
+    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+    if cmd[0] == "simbench":  # the entry point of this interpreter's environment, PATH or not
+        cmd = [sys.executable, "-m", "simbench", *cmd[1:]]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"failed ({done.returncode}): {' '.join(cmd)}\n{done.stderr[-2000:]}")
+    return done.stdout
+
+
+def spread(values: list[float]) -> dict[str, Any]:
+    """mean, std (ddof 1; 0 for one value) and the values themselves."""
+    arr = np.asarray(values, dtype=float)
+    std = float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+    return {"mean": float(arr.mean()), "std": std, "values": arr.tolist()}

@@ -1,0 +1,129 @@
+"""Experiment: the mapper's uncertainty heads under correlated and iid noise (Table I style).
+
+For each noise preset, generates a training dataset and a validation dataset from another
+root seed (reused when present), trains every head on the same data with the same seed,
+evaluates each on the validation keyframes and prints a markdown table and one JSON object
+with mAP (MapTR protocol), NLL, the oracle's NLL (the corruptor's exact Σ), KL to the truth
+and coverage of the 50/90/99 % regions.
+
+Configs are ``models/mapper-<head>.toml`` with ``--train KEY=VALUE`` overrides of [train]
+(e.g. a shorter κ schedule for fewer epochs), written to ``<out>/configs``. Runs go to
+``<out>/runs/<preset>-<head>`` and are reused when their evaluation exists; ``--jobs`` runs
+go in parallel, one torch thread each. Every command run is printed to stderr.
+
+    python benchmarks/mapper_experiment.py --out DIR [--presets correlated,iid]
+        [--heads det,iid-laplace,blockdiag,lrpd] [--train-scenes 42] [--val-scenes 8]
+        [--epochs 8] [--train kappa_warmup_epochs=2 ...] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from _experiment import run, write_config
+
+from simbench.cli_args import parse_param
+
+ROOT = Path(__file__).resolve().parent.parent
+METRICS = ("mAP", "nll", "oracle_nll", "kl_to_truth", "coverage90")
+
+
+def dataset(preset: str, out: Path, scenes: int, seed: int, workers: int) -> str:
+    if not (out / "manifest.json").is_file():
+        run(["simbench", "generate", "--scenario", preset, "--out", str(out),
+             "--scenes", str(scenes), "--seed", str(seed), "--workers", str(workers)])  # fmt: skip
+    return str(out)
+
+
+def one_run(job: dict[str, Any]) -> dict[str, Any]:
+    out = Path(job["out"])
+    result_path = out / "val_eval.json"
+    if result_path.is_file():
+        return json.loads(result_path.read_text())
+    run(["simbench", "train", "mapper", "--config", job["config"], "--data", job["train"],
+         "--out", str(out), "--seed", str(job["seed"]), "--quiet"]
+        + (["--resume"] if (out / "checkpoints").is_dir() else []))  # fmt: skip
+    text = run(["simbench", "eval", "mapper", str(out), "--data", job["val"], "--json"])
+    result = json.loads(text)
+    result_path.write_text(json.dumps(result, indent=2, sort_keys=True))
+    return result
+
+
+def row(result: dict[str, Any]) -> dict[str, Any]:
+    cov = result.get("coverage") or {}
+    return {
+        "mAP": result["mAP"],
+        "nll": result.get("nll"),
+        "oracle_nll": result.get("oracle_nll"),
+        "kl_to_truth": result.get("kl_to_truth"),
+        "coverage90": cov.get("90"),
+        "coverage": cov or None,
+        "energy_score": result.get("energy_score"),
+    }
+
+
+def markdown(table: dict[str, dict[str, dict[str, Any]]]) -> str:
+    lines = []
+    for preset, heads in table.items():
+        lines += [f"### noise preset `{preset}`", "", "| head | " + " | ".join(METRICS) + " |"]
+        lines.append("|---" * (1 + len(METRICS)) + "|")
+        for head, r in heads.items():
+            cells = ["—" if r[k] is None else f"{r[k]:.4g}" for k in METRICS]
+            lines.append(f"| {head} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="experiment directory")
+    parser.add_argument("--presets", default="correlated,iid")
+    parser.add_argument("--heads", default="det,iid-laplace,blockdiag,lrpd")
+    parser.add_argument("--train-scenes", type=int, default=42)
+    parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument("--train-seed", type=int, default=101)
+    parser.add_argument("--val-seed", type=int, default=202)
+    parser.add_argument("--seed", type=int, default=0, help="training seed")
+    parser.add_argument("--epochs", type=int, default=8)
+    parser.add_argument("--train", action="append", default=[], help="[train] KEY=VALUE")
+    parser.add_argument("--jobs", type=int, default=2, help="parallel runs (one thread each)")
+    args = parser.parse_args()
+
+    out = Path(args.out)
+    (out / "configs").mkdir(parents=True, exist_ok=True)
+    train_overrides = {"epochs": args.epochs, **dict(parse_param(p) for p in args.train)}
+    heads = args.heads.split(",")
+    for head in heads:
+        write_config(
+            ROOT / "models" / f"mapper-{head}.toml",
+            out / "configs" / f"{head}.toml",
+            {"train": train_overrides},
+        )
+    jobs, data = [], {}
+    for preset in args.presets.split(","):
+        train = dataset(preset, out / "data" / f"{preset}-train", args.train_scenes,
+                        args.train_seed, args.jobs)  # fmt: skip
+        val = dataset(preset, out / "data" / f"{preset}-val", args.val_scenes, args.val_seed,
+                      args.jobs)  # fmt: skip
+        data[preset] = {"train": train, "val": val}
+        for head in heads:
+            jobs.append({"preset": preset, "head": head, "seed": args.seed, "train": train,
+                         "val": val, "config": str(out / "configs" / f"{head}.toml"),
+                         "out": str(out / "runs" / f"{preset}-{head}")})  # fmt: skip
+    with ThreadPoolExecutor(args.jobs) as pool:
+        done = list(pool.map(one_run, jobs))
+    table: dict[str, dict[str, dict[str, Any]]] = {}
+    for job, res in zip(jobs, done):
+        table.setdefault(job["preset"], {})[job["head"]] = row(res)
+    report = {"table": table, "data": data, "seed": args.seed, "train_overrides": train_overrides}
+    (out / "results.json").write_text(json.dumps(report, indent=2, sort_keys=True))
+    print(markdown(table))
+    print(json.dumps(report, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
