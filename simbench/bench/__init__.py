@@ -41,6 +41,7 @@ def _bench(args: argparse.Namespace) -> int:
         reference_root=args.reference_dir,
         device=args.device,
         progress=not args.quiet,
+        executor=args.executor,
     )
     minutes = (time.perf_counter() - tic) / 60
     print(
@@ -57,6 +58,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     from simbench.bench.presets import public_presets
     from simbench.bench.reference import REFERENCE_ROOT
     from simbench.bench.runner import DEFAULT_OUT
+    from simbench.executors import EXECUTORS
 
     p = sub.add_parser(
         "bench",
@@ -81,6 +83,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="reference checkpoint root, holding <preset>/<model>/ (default models/reference)",
     )
     p.add_argument("--device", default="cpu", help="torch device of the mappers (default cpu)")
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS.names(),
+        default="local",
+        help="how datasets and closed-loop episodes run: local processes or Ray tasks "
+        "($RAY_ADDRESS, else a local Ray instance); results identical (default %(default)s)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_bench)
 

@@ -3,11 +3,11 @@
 A variant is a map source plus a forecaster: ``gt`` drives on the oracle map with the
 predictor trained on GT maps; ``det`` / ``iid-laplace`` / ``lrpd`` drive on that head's map
 with that head's predictor. The map is either the trained mapper itself (preset
-``loop_map = "mapper"``, map source ``mapper:RUN``) or, when the mapper in the loop is too
-slow for the preset's budget, the corruptor's observation reduced to what each head can
-express (``observation-det``: means only; ``observation-iid``: per-coordinate variances;
-``observation-lrpd``: the exact low-rank-plus-diagonal covariance). The env's built-in
-planner drives.
+``loop_map = "mapper"``, map source ``mapper:RUN``) or (``loop_map = "observation"``,
+cheaper, and free of the mapper's own errors) the corruptor's observation reduced to what
+each head can express (``observation-det``: means only; ``observation-iid``: per-coordinate
+variances; ``observation-lrpd``: the exact low-rank-plus-diagonal covariance). The env's
+built-in planner drives.
 
 The episodes are run by `simbench.env.rollout` (paired: episode i of every variant has the
 same road, traffic, noise and planner seeds; spawned workers, one thread each, so the result
@@ -111,13 +111,13 @@ def compact(variant: dict[str, Any], baseline: str) -> dict[str, Any]:
     return out
 
 
-def run(spec, workers: int, progress: bool) -> list[dict[str, Any]]:
-    """Every episode of `spec`: in a pool of `workers` processes, or inline for one (a
-    pool's start-up costs more than the tiny runs take; the results are the same)."""
+def run(spec, workers: int, progress: bool, executor: str = "local") -> list[dict[str, Any]]:
+    """Every episode of `spec`: by `workers` workers of `executor`, or inline for one local
+    worker (a pool's start-up costs more than the tiny runs take; the results are the same)."""
     from simbench.env.rollout import run_episode, run_rollouts, validate
 
-    if workers > 1:
-        return run_rollouts(spec, workers=workers, progress=progress)
+    if workers > 1 or executor != "local":
+        return run_rollouts(spec, workers=workers, progress=progress, executor=executor)
     validate(spec)
     return [row for i in range(spec.episodes) for row in run_episode(spec, i)]
 
@@ -133,8 +133,10 @@ def evaluate_closed_loop(
     map_rank: int,
     seed: int,
     progress: bool = False,
+    executor: str = "local",
 ) -> dict[str, Any]:
-    """Closed-loop summaries of every variant, and of the sweep variants per ℓ.
+    """Closed-loop summaries of every variant, and of the sweep variants per ℓ (the episodes
+    run on `executor`, see `run`).
 
     One rollout for the main table and one for the whole sweep (every (variant, ℓ) a variant
     of it, so all ℓ share their episodes' roads and traffic).
@@ -145,7 +147,7 @@ def evaluate_closed_loop(
     main = rollout_spec(
         preset, {v: (v, None) for v in PREDICTION_VARIANTS}, *args, preset.episodes, seed
     )
-    results = run(main, preset.workers, progress)
+    results = run(main, preset.workers, progress, executor)
     summary = summarize(results, main, baseline=BASELINE)["variants"]
     variants = {v: compact(summary[v], BASELINE) for v in PREDICTION_VARIANTS}
 
@@ -153,7 +155,7 @@ def evaluate_closed_loop(
         _sweep_name(v, ell): (v, ell) for ell in preset.sweep_length_scales for v in SWEEP_VARIANTS
     }
     spec = rollout_spec(preset, names, *args, preset.sweep_episodes, seed + 1)
-    results = run(spec, preset.workers, progress)
+    results = run(spec, preset.workers, progress, executor)
     sweep = []
     for ell in preset.sweep_length_scales:
         base = _sweep_name(BASELINE, ell)

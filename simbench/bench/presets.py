@@ -58,7 +58,8 @@ class Preset:
     planner: overrides of the built-in planner's `PlannerConfig` (e.g. map_samples).
     loop_map: "mapper" (the trained mapper runs inside the loop) or "observation" (the
         corruptor's observation with the uncertainty each head can express, see
-        `OBSERVATION_SOURCES`: the mapper is too slow for the budget).
+        `OBSERVATION_SOURCES`: cheaper, and it isolates the uncertainty representation from
+        the mapper's own errors).
     reference: "require" (load ``models/reference/<preset>/``, error if missing),
         "optional" (load it when present, else train).
     model_seed: the seed every model and the training data use (None: the bench seed). A
@@ -148,10 +149,10 @@ PRESETS: dict[str, Preset] = {
         val_scenes=2,
         sweep_scenes=1,
         sweep_length_scales=(0.0, 2.0, 5.0, 10.0, 30.0),
-        episodes=4,
+        episodes=10,
         sweep_episodes=1,
         episode_s=10.0,
-        loop_map="observation",
+        loop_map="mapper",
         reference="require",
         mapper_model=_SMALL_MAPPER,
         mapper_train={

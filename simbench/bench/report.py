@@ -257,7 +257,7 @@ def markdown(
     if observation:
         lines += [
             "",
-            "**Map source**: the mapper in the loop is too slow for this preset's budget, so "
+            "**Map source**: this preset keeps the mapper out of the loop: "
             "the variants drive on the corruptor's observation reduced to what each head can "
             "express (`observation-det`: means only, `observation-iid`: per-coordinate "
             "variances, `observation-lrpd`: the exact low-rank + diagonal covariance), each "

@@ -42,6 +42,7 @@ from simbench.bench.reference import (
 )
 from simbench.config import to_dict
 from simbench.errors import ConfigError
+from simbench.executors import make_executor
 
 DEFAULT_OUT = "out/bench"
 
@@ -86,9 +87,11 @@ class BenchPlan:
         make_reference: bool,
         reference_root: Path,
         progress: bool,
+        executor: str = "local",
     ) -> None:
         self.preset, self.out, self.seed, self.device = preset, out, seed, device
         self.progress = progress
+        self.executor = executor  # how data and episodes run; no stage's spec: same results
         self.model_seed = preset.models_seed(seed)
         self.stages: dict[str, Stage] = {}
         self.recipes: dict[str, dict[str, Any]] = {}
@@ -114,7 +117,7 @@ class BenchPlan:
                 output=f"data/{name}",
                 spec=st.data_spec(scenario),
                 deps=(),
-                run=lambda work: st.generate(scenario, work, workers, self.progress),
+                run=lambda work: st.generate(scenario, work, workers, self.progress, self.executor),
                 resumable=True,
             )
         )
@@ -165,7 +168,9 @@ class BenchPlan:
                     output="data/train",
                     spec=train_data,
                     deps=(),
-                    run=lambda work: st.generate(train_scenario, work, p.workers, self.progress),
+                    run=lambda work: st.generate(
+                        train_scenario, work, p.workers, self.progress, self.executor
+                    ),
                     resumable=True,
                 )
             )
@@ -365,7 +370,9 @@ class BenchPlan:
             deps += [f"mapper/{h}" for h in HEADS]
 
         def run(work: Path) -> dict[str, Any]:
-            result = cl.evaluate_closed_loop(p, predictors, mappers, rank, seed, self.progress)
+            result = cl.evaluate_closed_loop(
+                p, predictors, mappers, rank, seed, self.progress, self.executor
+            )
             st.write_json(work, result)
             return {v: r["score"] for v, r in result["variants"].items()}
 
@@ -421,11 +428,14 @@ def run_bench(
     device: str = "cpu",
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    executor: str = "local",
 ) -> BenchResult:
     """Run (or resume) the bench of `preset` in `out` with root `seed`; returns the report.
 
     make_reference: train every model (ignoring references) and write them to
     `reference_root/<preset>/` with model cards. device: torch device of the mappers.
+    executor: "local" or "ray" (``$RAY_ADDRESS``, else a local Ray instance) for dataset
+    generation and closed-loop episodes, `simbench.executors`; the results do not depend on it.
     Raises `SimbenchError` for an unknown preset, an unwritable or foreign out directory, a
     journal of another preset or seed, and a missing (where required) or mismatched reference.
     """
@@ -436,10 +446,11 @@ def run_bench(
         raise ConfigError(f"--seed must be >= 0, got {seed}")
     log = log or (lambda msg: print(msg, file=sys.stderr))
     device = st.check_device(device)
+    make_executor(executor, p.workers)  # an unknown name or a missing Ray fails here, first
     out = Path(out)
     reference_root = Path(reference_root)
     # Planning checks the reference checkpoints before anything touches the disk.
-    plan = BenchPlan(p, out, int(seed), device, make_reference, reference_root, progress)
+    plan = BenchPlan(p, out, int(seed), device, make_reference, reference_root, progress, executor)
     with locked(out):
         journal = StageJournal.open(out, {"preset": p.name, "seed": int(seed)})
         result = BenchResult(out=out, report={})

@@ -89,11 +89,14 @@ def predictor_config(preset: Preset, variant: str, seed: int) -> PredictorRunCon
 
 
 # --- stage bodies ---------------------------------------------------------------------------
-def generate(scenario: Scenario, work: Path, workers: int, progress: bool) -> dict[str, Any]:
-    """Generate (or resume) the dataset of `scenario` into `work`."""
+def generate(
+    scenario: Scenario, work: Path, workers: int, progress: bool, executor: str = "local"
+) -> dict[str, Any]:
+    """Generate (or resume) the dataset of `scenario` into `work` (the bytes do not depend on
+    `workers` or `executor`)."""
     from simbench.data.generate import generate_dataset
 
-    report = generate_dataset(scenario, work, workers=workers, progress=progress)
+    report = generate_dataset(scenario, work, workers=workers, progress=progress, executor=executor)
     return {"keyframes": report.manifest["totals"]["keyframes"], "scenes": scenario.dataset.scenes}
 
 
