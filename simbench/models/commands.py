@@ -60,6 +60,7 @@ def _dataset(path: str):
 
 def _train(args: argparse.Namespace) -> int:
     from simbench.models.mapper.config import load_mapper_config
+    from simbench.train.distributed import current_launch
     from simbench.train.mapper import train_mapper
 
     config = load_mapper_config(args.config)
@@ -74,7 +75,8 @@ def _train(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.quiet,
     )
-    print(json.dumps(summary, indent=2, sort_keys=True))
+    if current_launch().rank == 0:  # under torchrun, one summary
+        print(json.dumps(summary, indent=2, sort_keys=True))
     return 0
 
 

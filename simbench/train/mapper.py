@@ -13,6 +13,10 @@ run's seed (the global RNG is saved and restored around training, and its state 
 every checkpoint); each epoch's frame order is drawn from a `torch.Generator` seeded from
 (seed, epoch). So a seed fixes the checkpoint bytes on one thread, and a resumed run equals an
 uninterrupted one.
+
+Under torchrun (`simbench.train.distributed`) every rank runs this loop on its contiguous slice
+of each global batch of `train.batch_size` frames, with the loss normalised by the matched GT
+elements of the whole batch; rank 0 alone writes the run directory.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from simbench.train.checkpoint import (
     tensors_from_bytes,
     tensors_to_bytes,
 )
+from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
 
 RUN_FILE = "run.json"
@@ -69,6 +74,15 @@ def build_mapper(cfg: ModelConfig, seed: int) -> Mapper:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return Mapper(cfg)
+
+
+def parameter_groups(model: Mapper) -> tuple[list[str], list[str]]:
+    """Names of the weight-decayed parameters and of the others (norms, biases, queries), in
+    the order of AdamW's two parameter groups: optimizer state index i is the i-th name."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim <= 1 or name in _NO_DECAY else decay).append(name)
+    return decay, no_decay
 
 
 def open_datasets(dirs: Sequence[str | Path]) -> list[Any]:
@@ -197,11 +211,14 @@ def train_mapper(
     data: dataset directories (mixed with `mix` weights when given). epochs overrides
     `config.train.epochs`. resume: continue from the newest checkpoint in `out` (whose config
     must match). A non-empty `out` without `resume` is an error, so nothing is overwritten.
+    Under torchrun the ranks share each global batch (`simbench.train.distributed`).
     """
     out = Path(out)
     if epochs is not None:
         if epochs < 1:
             raise ConfigError(f"--epochs must be >= 1, got {epochs}")
+    launch = current_launch()
+    check_divisible(config.train.batch_size, launch, "train.batch_size")
     datasets = open_datasets(data)
     spec = RunSpec(
         config=config,
@@ -210,18 +227,32 @@ def train_mapper(
         seed=int(seed),
         epochs=int(epochs if epochs is not None else config.train.epochs),
     )
+    with distributed(parse_device(device), launch) as ctx:
+        return _train(spec, datasets, out, resume, ctx, progress)
+
+
+def _train(
+    spec: RunSpec,
+    datasets: list[Any],
+    out: Path,
+    resume: bool,
+    ctx: DistContext,
+    progress: bool,
+) -> dict[str, Any]:
+    config = spec.config
     ckpt = None
+    rewrite_run = False
     if resume:
         if not (out / RUN_FILE).is_file():
             raise InputFileError(f"--resume: {out} holds no training run ({RUN_FILE} missing)")
         ckpt = latest_checkpoint(out / "checkpoints")
-        _check_resumable(out, spec)
-    else:
-        if out.exists() and any(out.iterdir()):
-            raise InputFileError(
-                f"run directory {out} is not empty; pass --resume to continue it or choose a "
-                f"new --out"
-            )
+        rewrite_run = _check_resumable(out, spec)
+    elif out.exists() and any(out.iterdir()):
+        raise InputFileError(
+            f"run directory {out} is not empty; pass --resume to continue it or choose a new --out"
+        )
+    ctx.barrier()  # every rank has checked the run directory before rank 0 writes to it
+    if ctx.is_main and (rewrite_run or not resume):
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / RUN_FILE, spec.to_json())
 
@@ -234,34 +265,36 @@ def train_mapper(
     frames = t.frames_per_epoch or sum(sizes)
     steps_per_epoch = -(-frames // t.batch_size)
     total_steps = steps_per_epoch * spec.epochs
-    dev = parse_device(device)
+    dev = ctx.device
     if t.num_threads > 0:
         torch.set_num_threads(t.num_threads)
 
     with torch.random.fork_rng(devices=[]):
         model = build_mapper(config.model, spec.seed).to(dev)
-        decay, no_decay = [], []
-        for name, p in model.named_parameters():
-            (no_decay if p.ndim <= 1 or name in _NO_DECAY else decay).append(p)
+        params = dict(model.named_parameters())
+        decay, no_decay = parameter_groups(model)
         optim = torch.optim.AdamW(
             [
-                {"params": decay, "weight_decay": t.weight_decay},
-                {"params": no_decay, "weight_decay": 0.0},
+                {"params": [params[n] for n in decay], "weight_decay": t.weight_decay},
+                {"params": [params[n] for n in no_decay], "weight_decay": 0.0},
             ],
             lr=t.lr,
         )
         torch.manual_seed(spec.seed)
+        ctx.reseed(spec.seed)
         step = 0
         if ckpt is not None:
             model.load_state_dict(ckpt.model)
             optim.load_state_dict(ckpt.optimizer)
-            torch.set_rng_state(ckpt.extra["rng/torch"])
+            ctx.restore_rng(ckpt.extra, spec.seed, ckpt.step)
             step = ckpt.step
-        logger = RunLogger(out, LOG_COLUMNS)
-        logger.truncate_after(step)
+        logger = RunLogger(out, LOG_COLUMNS) if ctx.is_main else None
+        if logger is not None:
+            logger.truncate_after(step)
         try:
             summary = _loop(
                 model,
+                ctx,
                 optim,
                 concat,
                 sizes,
@@ -272,16 +305,18 @@ def train_mapper(
                 steps_per_epoch,
                 total_steps,
                 frames,
-                dev,
                 progress,
             )
         finally:
-            logger.close()
+            if logger is not None:
+                logger.close()
     summary["params"] = count_parameters(model)
     return summary
 
 
-def _check_resumable(out: Path, spec: RunSpec) -> None:
+def _check_resumable(out: Path, spec: RunSpec) -> bool:
+    """Raise unless `spec` may continue the run in `out`; True when run.json needs rewriting
+    (only the number of epochs changed)."""
     try:
         saved = json.loads((out / RUN_FILE).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -293,31 +328,33 @@ def _check_resumable(out: Path, spec: RunSpec) -> None:
                 f"--resume: the {key} differs from the run in {out}; resume with the same "
                 f"config, --data, --mix and --seed"
             )
-    if saved.get("epochs") != now["epochs"]:
-        atomic_write_json(out / RUN_FILE, now)
+    return saved.get("epochs") != now["epochs"]
 
 
 def _loop(
     model: Mapper,
+    ctx: DistContext,
     optim: torch.optim.Optimizer,
     concat: ConcatDataset,
     sizes: list[int],
     spec: RunSpec,
     out: Path,
-    logger: RunLogger,
+    logger: RunLogger | None,
     step: int,
     steps_per_epoch: int,
     total_steps: int,
     frames: int,
-    dev: torch.device,
     progress: bool,
 ) -> dict[str, Any]:
     from tqdm import tqdm
 
     cfg = spec.config
     t = cfg.train
+    net = ctx.wrap(model)
     model.train()
-    bar = tqdm(total=total_steps, initial=step, disable=not progress, desc="train mapper")
+    bar = tqdm(
+        total=total_steps, initial=step, disable=not (progress and ctx.is_main), desc="train mapper"
+    )
     last: dict[str, float] = {}
     tic = time.perf_counter()
     while step < total_steps:
@@ -326,24 +363,27 @@ def _loop(
         batches = [order[i : i + t.batch_size].tolist() for i in range(0, frames, t.batch_size)][
             step - epoch * steps_per_epoch :
         ]
+        shards = [ctx.shard(b) for b in batches]
         # An own generator keeps the loader from drawing its worker seed from the global RNG.
         loader = DataLoader(
             concat,
-            batch_sampler=batches,
+            batch_sampler=[idx for idx, _ in shards],
             collate_fn=collate,
             num_workers=t.num_workers,
             generator=torch.Generator().manual_seed(spec.seed),
         )
-        for batch in loader:
-            batch = _move(batch, dev)
+        for batch, global_batch, (_, real) in zip(loader, batches, shards):
+            batch = _move(batch, ctx.device)
             lr = lr_at(step, total_steps, cfg)
             kappa = kappa_at(step / steps_per_epoch, cfg)
             for group in optim.param_groups:
                 group["lr"] = lr
-            outputs = model(batch["raster"])
+            outputs = net(batch["raster"])
             terms = mapper_loss(model, outputs, batch, cfg.loss, kappa)
-            loss = terms["total"]
-            if not torch.isfinite(loss):
+            # Hungarian matching pairs min(Q, K) elements per frame: the loss's normaliser.
+            matched = int(batch["gt_mask"].sum(-1).clamp(max=model.cfg.num_queries).sum())
+            loss, values = ctx.reduce_loss(terms, "total", matched, real, outputs)
+            if not math.isfinite(values["total"]):
                 raise DataError(
                     f"non-finite loss at step {step}; lower train.lr or check the dataset"
                 )
@@ -357,26 +397,30 @@ def _loop(
                 "epoch": step / steps_per_epoch,
                 "lr": lr,
                 "kappa": kappa,
-                **{k: float(v.detach()) for k, v in terms.items() if k != "total"},
-                "loss": float(loss.detach()),
+                **{k: v for k, v in values.items() if k != "total"},
+                "loss": values["total"],
                 "grad_norm": float(grad_norm),
-                "frames_per_s": len(batch["frame_id"]) / max(toc - tic, 1e-9),
+                "frames_per_s": len(global_batch) / max(toc - tic, 1e-9),
             }
             tic = toc
-            logger.log(step, last)
+            if logger is not None:
+                logger.log(step, last)
             bar.update(1)
             bar.set_postfix(loss=f"{last['loss']:.3f}", kappa=f"{kappa:.2f}")
             epoch_end = step % steps_per_epoch == 0
             periodic = t.checkpoint_every > 0 and step % t.checkpoint_every == 0
             if epoch_end or periodic or step == total_steps:
-                _save(model, optim, spec, out, step, steps_per_epoch, kappa)
+                _save(model, ctx, optim, spec, out, step, steps_per_epoch, kappa)
     bar.close()
-    write_final(model, spec, out, step)
+    if ctx.is_main:
+        write_final(model, spec, out, step)
+    ctx.barrier()  # the final model exists when any rank returns
     return {"steps": step, "epochs": spec.epochs, "last": last, "run": str(out)}
 
 
 def _save(
     model: Mapper,
+    ctx: DistContext,
     optim: torch.optim.Optimizer,
     spec: RunSpec,
     out: Path,
@@ -384,13 +428,16 @@ def _save(
     steps_per_epoch: int,
     kappa: float,
 ) -> None:
+    rng = ctx.rng_state()  # collective: every rank's RNG state goes to rank 0
+    if not ctx.is_main:
+        return
     save_checkpoint(
         out / "checkpoints",
         step,
         model.state_dict(),
         optim.state_dict(),
         {"epoch": step / steps_per_epoch, "kappa": kappa, "run": spec.to_json()},
-        extra_tensors={"rng/torch": torch.get_rng_state()},
+        extra_tensors=rng,
         keep=spec.config.train.keep_checkpoints,
     )
 
@@ -458,6 +505,7 @@ __all__ = [
     "load_mapper_run",
     "lr_at",
     "open_datasets",
+    "parameter_groups",
     "train_mapper",
     "write_final",
 ]

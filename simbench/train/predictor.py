@@ -6,6 +6,10 @@ on, their N, head and rank), checkpoints ``ckpt/step-*/`` (safetensors + JSON, s
 and ``train_summary.json``. Training resumes from the newest checkpoint; a resumed run ends
 with the same weights, byte for byte, as an uninterrupted one (the shuffling of epoch e is
 drawn from a generator seeded by (seed, e), and torch's RNG state is checkpointed).
+
+Under torchrun (`simbench.train.distributed`, gloo) every rank takes its contiguous slice of
+each global batch of `train.batch_size` keyframes, with the loss normalised by the training
+agents of the whole batch; rank 0 alone writes the run directory.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from simbench.train.checkpoint import (
     tensors_from_bytes,
     tensors_to_bytes,
 )
+from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
 
 WHO = ("ego", "all")
@@ -157,9 +162,12 @@ def train_predictor(
 ) -> dict[str, Any]:
     """Train (or resume) a predictor run in `out`; returns the training summary.
 
-    on_epoch(epoch, losses) is called after each epoch's checkpoint is written.
+    on_epoch(epoch, losses) is called after each epoch's checkpoint is written. Under torchrun
+    the ranks share each global batch (`simbench.train.distributed`).
     """
     out = Path(out)
+    launch = current_launch()
+    check_divisible(cfg.train.batch_size, launch, "train.batch_size")
     ds = predictor_dataset(cfg, data, maps)
     record = _run_record(cfg, ds, maps)
     config_path = out / "config.json"
@@ -175,8 +183,23 @@ def train_predictor(
         summary_path = out / "train_summary.json"
         if (out / "model.safetensors").is_file() and summary_path.is_file():
             return json.loads(summary_path.read_text())  # already finished
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(config_path, record)
+    with distributed(torch.device("cpu"), launch) as ctx:
+        return _train(cfg, ds, record, out, ctx, progress, on_epoch)
+
+
+def _train(
+    cfg: PredictorRunConfig,
+    ds: PredictorDataset,
+    record: dict[str, Any],
+    out: Path,
+    ctx: DistContext,
+    progress: bool,
+    on_epoch: Callable[[int, dict[str, float]], None] | None,
+) -> dict[str, Any]:
+    ctx.barrier()  # every rank has checked the run directory before rank 0 writes to it
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "config.json", record)
 
     tc = cfg.train
     with _threads(tc.num_threads), torch.random.fork_rng(devices=[]):
@@ -188,19 +211,22 @@ def train_predictor(
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda s: _lr_factor(s, total, tc.warmup_steps)
         )
-        logger = RunLogger(out, ["epoch", "loss", "reg", "cls", "lr"])
+        logger = RunLogger(out, ["epoch", "loss", "reg", "cls", "lr"]) if ctx.is_main else None
         start_epoch = 0
+        ctx.reseed(tc.seed)
         ckpt = latest_checkpoint(out / "ckpt")
         if ckpt is not None:
             model.load_state_dict(ckpt.model)
             opt.load_state_dict(ckpt.optimizer)
             sched.load_state_dict(ckpt.state["scheduler"])
-            torch.set_rng_state(ckpt.extra["rng/torch"])
+            ctx.restore_rng(ckpt.extra, tc.seed, ckpt.step)
             start_epoch = int(ckpt.state["epoch"]) + 1
-            logger.truncate_after(ckpt.step)
+            if logger is not None:
+                logger.truncate_after(ckpt.step)
         step = start_epoch * steps_per_epoch
+        net = ctx.wrap(model)
         epochs: Any = range(start_epoch, tc.epochs)
-        if progress:
+        if progress and ctx.is_main:
             from tqdm import tqdm
 
             epochs = tqdm(epochs, desc="train predictor", unit="epoch")
@@ -209,35 +235,43 @@ def train_predictor(
             model.train()
             sums = {"loss": 0.0, "reg": 0.0, "cls": 0.0}
             gen = torch.Generator().manual_seed(tc.seed * 100_003 + epoch)
-            order = torch.randperm(len(ds), generator=gen)
-            for batch in iterate_batches(ds, tc.batch_size, cfg.model.map_rank, order):
+            order = torch.randperm(len(ds), generator=gen).tolist()
+            for start in range(0, len(order), tc.batch_size):
+                local, real = ctx.shard(order[start : start + tc.batch_size])
+                batch = collate_predictor([ds[i] for i in local], cfg.model.map_rank)
+                forecast = net(batch.inputs)
                 losses = prediction_loss(
-                    model(batch.inputs), batch.future, batch.future_valid, batch.inputs.agent_mask
+                    forecast, batch.future, batch.future_valid, batch.inputs.agent_mask
                 )
+                # the loss's normaliser: agents with a valid future step
+                agents = int((batch.inputs.agent_mask & batch.future_valid.any(-1)).sum())
+                loss, values = ctx.reduce_loss(losses, "loss", agents, real, forecast)
                 opt.zero_grad()
-                losses["loss"].backward()
+                loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
                 opt.step()
                 sched.step()
                 step += 1
                 for k in sums:
-                    sums[k] += float(losses[k].detach())
+                    sums[k] += values[k]
             last = {k: v / steps_per_epoch for k, v in sums.items()}
             if not all(np.isfinite(v) for v in last.values()):
                 raise DataError(f"predictor training diverged at epoch {epoch}: {last}")
-            logger.log(step, {"epoch": epoch, **last, "lr": sched.get_last_lr()[0]})
-            save_checkpoint(
-                out / "ckpt",
-                step,
-                model.state_dict(),
-                opt.state_dict(),
-                {"epoch": epoch, "scheduler": sched.state_dict()},
-                extra_tensors={"rng/torch": torch.get_rng_state()},
-            )
+            rng = ctx.rng_state()  # collective: every rank's RNG state goes to rank 0
+            if logger is not None:  # rank 0
+                logger.log(step, {"epoch": epoch, **last, "lr": sched.get_last_lr()[0]})
+                save_checkpoint(
+                    out / "ckpt",
+                    step,
+                    model.state_dict(),
+                    opt.state_dict(),
+                    {"epoch": epoch, "scheduler": sched.state_dict()},
+                    extra_tensors=rng,
+                )
             if on_epoch is not None:
                 on_epoch(epoch, last)
-        logger.close()
-    atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
+        if logger is not None:
+            logger.close()
     summary = {
         "epochs": tc.epochs,
         "steps": step,
@@ -245,7 +279,10 @@ def train_predictor(
         "skipped": ds.skipped,
         **last,
     }
-    atomic_write_json(out / "train_summary.json", summary)
+    if ctx.is_main:
+        atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
+        atomic_write_json(out / "train_summary.json", summary)
+    ctx.barrier()  # the final model exists when any rank returns
     return summary
 
 

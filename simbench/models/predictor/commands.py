@@ -23,6 +23,7 @@ def _check_data(data: str) -> str:
 
 def _train(args: argparse.Namespace) -> int:
     from simbench.config import replace
+    from simbench.train.distributed import current_launch
     from simbench.train.predictor import load_predictor_config, train_predictor
 
     cfg = load_predictor_config(args.config)
@@ -36,7 +37,8 @@ def _train(args: argparse.Namespace) -> int:
     summary = train_predictor(
         cfg, _check_data(args.data), _check_maps(args.maps), args.out, progress=not args.quiet
     )
-    print(json.dumps({"run": args.out, **summary}, sort_keys=True))
+    if current_launch().rank == 0:  # under torchrun, one summary
+        print(json.dumps({"run": args.out, **summary}, sort_keys=True))
     return 0
 
 
