@@ -11,6 +11,7 @@ from typing import Any
 
 from simbench.cli_args import output_path
 from simbench.errors import ConfigError
+from simbench.executors import add_executor_args
 from simbench.scenario import DEFAULT_SCENARIO, load_scenario
 
 
@@ -21,7 +22,13 @@ def _generate(args: argparse.Namespace) -> int:
     scenario = with_overrides(load_scenario(args.scenario), scenes=args.scenes, seed=args.seed)
     scenario = _with_nuscenes_root(scenario, args.dataroot, args.version)
     report = generate_dataset(
-        scenario, args.out, workers=args.workers, plugins=args.plugin or (), progress=True
+        scenario,
+        args.out,
+        workers=args.workers,
+        plugins=args.plugin or (),
+        progress=True,
+        executor=args.executor,
+        ray_address=args.ray_address,
     )
     t = report.manifest["totals"]
     print(
@@ -133,7 +140,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="dataset directory (created; resumed if partial)")
     p.add_argument("--scenes", type=int, help="number of scenes (default: the scenario's)")
-    p.add_argument("--workers", type=int, default=1, help="processes (default %(default)s)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="shards made at once (default %(default)s)"
+    )
+    add_executor_args(p)
     p.add_argument("--seed", type=int, help="root seed (default: the scenario's)")
     p.add_argument(
         "--plugin",

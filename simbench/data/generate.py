@@ -1,26 +1,22 @@
 """`generate_dataset`: a scenario → sharded keyframes + `manifest.json`, resumable and parallel.
 
 Work is split into shards of `dataset.scenes_per_shard` consecutive scenes. Each shard is
-made by one process (libsumo is per-process, so a worker runs one scene at a time), written
-atomically, then recorded in the progress journal. A rerun after a crash or a kill skips the
-shards whose file matches the checksum in the journal and makes the rest; the manifest is
-written last. Because every scene seeds itself from (root seed, scene index), the bytes of
-every shard and of the manifest do not depend on the number of workers or on interruptions.
+made by one task of a `simbench.executors` executor (a pool process or a Ray task; libsumo is
+per-process, so a worker runs one scene at a time), written atomically, then recorded in the
+progress journal. A rerun after a crash or a kill skips the shards whose file matches the
+checksum in the journal and makes the rest; the manifest is written last. Because every scene
+seeds itself from (root seed, scene index), the bytes of every shard and of the manifest do
+not depend on the number of workers, on the executor or on interruptions.
 """
 
 from __future__ import annotations
 
 import fcntl
 import importlib
-import multiprocessing
 import os
 import sys
 import tempfile
-import threading
-import time
 from collections.abc import Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +41,7 @@ from simbench.data.manifest import (
 from simbench.data.pipeline import ScenePipeline
 from simbench.data.shard import file_sha256, write_shard
 from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.executors import ExecutorError, make_executor
 from simbench.scenario import Scenario
 
 
@@ -91,7 +88,7 @@ def plan_shards(scenario: Scenario, out: Path) -> list[ShardJob]:
 
 
 def run_shard_job(job: ShardJob) -> ShardRecord:
-    """Make, write and checksum one shard (runs in a worker process or inline)."""
+    """Make, write and checksum one shard (runs in a worker, a Ray task or inline)."""
     pipeline = ScenePipeline(job.scenario)
     seed = job.scenario.seed
     keyframes = [kf for i in range(job.start, job.stop) for kf in pipeline.scene_keyframes(i, seed)]
@@ -115,18 +112,30 @@ def generate_dataset(
     workers: int = 1,
     plugins: Sequence[str] = (),
     progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> GenerateReport:
     """Generate (or finish) the dataset of `scenario` in directory `out`.
 
     scenario: fully resolved, including `dataset.scenes` and the root `seed`.
-    workers: processes; 1 runs inline. plugins: modules imported first in every process, for
-        road sources, traffic backends or noise kernels registered outside simbench.
+    workers: shards made at once; 1 with the local executor runs inline. plugins: modules
+        imported first in every process, for road sources, traffic backends or noise kernels
+        registered outside simbench.
     progress: a tqdm bar on stderr.
+    executor: "local" (process pool) or "ray" (Ray tasks; `ray_address` or ``$RAY_ADDRESS``,
+        else a local Ray instance), see `simbench.executors`. The bytes do not depend on it.
     Raises `InputFileError` if `out` cannot be written and `DataError` if it holds a dataset
-    (complete or not) made from a different configuration.
+    (complete or not) made from a different configuration or a worker died.
     """
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    runner = make_executor(
+        executor,
+        workers,
+        initializer=import_plugins,
+        initargs=(tuple(plugins),),
+        address=ray_address,
+    )
     import_plugins(plugins)
     pipeline = ScenePipeline(scenario)  # validates the whole scenario before touching disk
     fp = fingerprint(pipeline.resolved_config(), scenario.seed)
@@ -136,7 +145,7 @@ def generate_dataset(
         previous = _previous_records(root, fp)
         journal = Journal.open(root, fp)
         previous.update(journal.records)
-        jobs = plan_shards(scenario, root)
+        jobs = plan_shards(scenario, root.resolve())  # absolute: workers may run elsewhere
         done: dict[int, ShardRecord] = {}
         for job in jobs:
             rec = previous.get(job.index)
@@ -152,43 +161,18 @@ def generate_dataset(
             disable=not progress,
         )
         with bar:
-            for rec in _run(pending, workers, plugins):
-                journal.record(rec)
-                done[rec.index] = rec
-                bar.update(rec.counts["scenes"])
+            try:
+                # Journaled as each shard lands, so a rerun after a kill keeps it.
+                for _, rec in runner.as_completed(run_shard_job, pending):
+                    journal.record(rec)
+                    done[rec.index] = rec
+                    bar.update(rec.counts["scenes"])
+            except ExecutorError as exc:
+                raise DataError(f"{exc}; rerun the same command to resume") from None
         manifest = build_manifest(fp["config"], scenario.seed, [done[j.index] for j in jobs])
         write_manifest(root, manifest)
         journal.remove()
     return GenerateReport(root, manifest, written=len(pending), reused=len(jobs) - len(pending))
-
-
-def _run(jobs: list[ShardJob], workers: int, plugins: Sequence[str]) -> Iterator[ShardRecord]:
-    """Run `jobs`, yielding each record as soon as its shard is on disk."""
-    if not jobs:
-        return
-    if workers == 1:
-        for job in jobs:
-            yield run_shard_job(job)
-        return
-    context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)),
-        mp_context=context,
-        initializer=_worker_init,
-        initargs=(tuple(plugins), os.getpid()),
-    )
-    try:
-        pending = {pool.submit(run_shard_job, job) for job in jobs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in sorted(finished, key=lambda f: f.exception() is not None):
-                yield future.result()
-    except BrokenProcessPool as exc:
-        raise DataError(
-            f"a generation worker died ({exc}); rerun the same command to resume"
-        ) from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def import_plugins(plugins: Sequence[str]) -> None:
@@ -197,18 +181,6 @@ def import_plugins(plugins: Sequence[str]) -> None:
             importlib.import_module(name)
         except ImportError as exc:
             raise ConfigError(f"cannot import plugin module {name!r}: {exc}") from None
-
-
-def _worker_init(plugins: tuple[str, ...], parent_pid: int) -> None:
-    import_plugins(plugins)
-
-    # A worker whose parent was killed would otherwise wait for work forever.
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
 
 
 def _prepare_dir(root: Path) -> Path:

@@ -19,6 +19,7 @@ from simbench.env.rollout import (
     variant_config,
 )
 from simbench.errors import ConfigError
+from simbench.executors import add_executor_args
 from simbench.io import atomic_write_json
 
 ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
@@ -47,7 +48,13 @@ def _rollout(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     start = time.perf_counter()
-    results = run_rollouts(spec, workers=args.workers, progress=not args.json)
+    results = run_rollouts(
+        spec,
+        workers=args.workers,
+        progress=not args.json,
+        executor=args.executor,
+        ray_address=args.ray_address,
+    )
     summary = {
         "scenario": args.scenario,
         "backend": args.backend,
@@ -56,6 +63,7 @@ def _rollout(args: argparse.Namespace) -> int:
         "episode_s": args.episode_s,
         "seed": args.seed,
         "workers": args.workers,
+        "executor": args.executor,
         "wall_s": round(time.perf_counter() - start, 2),
         **summarize(results, spec),
     }
@@ -88,7 +96,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--predictor", default="cv", help="cv | oracle | a predictor run directory (default cv)"
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per variant")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (spawned)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="episodes run at once (default %(default)s)"
+    )
+    add_executor_args(p)
     p.add_argument("--seed", type=int, default=0, help="root seed (default %(default)s)")
     p.add_argument("--episode-s", type=float, default=20.0, help="episode length, seconds")
     p.add_argument("--backend", choices=sorted(ENV_IDS), default="sumo")

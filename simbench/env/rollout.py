@@ -4,8 +4,10 @@ Episode i of every variant uses the same seeds, ``SeedSequence(root, spawn_key=(
 for the env (road, traffic, noise and route, see `ClosedLoopEnv.reset`) and one for the
 planner's map samples. The variants differ only in how the ego perceives the map, so
 differences between them are paired. A worker runs all variants of an episode in turn (their
-road is built once, `simbench.env.roads`); workers are spawned processes, one libsumo each,
-with one BLAS/torch thread, so every episode's result is the same for any number of workers.
+road is built once, `simbench.env.roads`); episodes are the tasks of a `simbench.executors`
+executor (inline for one local worker, else spawned processes or Ray tasks, one libsumo each),
+with one BLAS/torch thread, so every episode's result is the same for any number of workers
+and either executor.
 
 Summaries: per variant and metric the mean and a 95 % percentile-bootstrap interval over
 episodes (2000 resamples, seeded by the root seed), and the paired differences against the
@@ -18,8 +20,6 @@ so the comparison stays paired; ``failed_episodes`` lists them.
 from __future__ import annotations
 
 import json
-import multiprocessing
-import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -30,6 +30,7 @@ import numpy as np
 from simbench.config import check_range
 from simbench.env.backend import SimulatorError
 from simbench.errors import ConfigError, SimbenchError
+from simbench.executors import make_executor
 
 BOOTSTRAP_RESAMPLES = 2000
 REPORTED = (
@@ -55,7 +56,6 @@ OBSERVATION_VARIANTS = {
     "observation-det": {"map_estimator": "observation", "map_uncertainty": "none"},
 }
 DEFAULT_VARIANTS = ("oracle", "observation-det", "observation-iid", "observation-lrpd")
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def variant_config(map_source: str) -> dict[str, Any]:
@@ -128,12 +128,6 @@ def validate(spec: RolloutSpec) -> None:
 _ENVS: dict[str, Any] = {}  # this worker's envs, by id and config
 
 
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
     """All variants of one episode, in this process: one summary dict per variant."""
     import gymnasium as gym
@@ -175,36 +169,26 @@ def _run_task(args: tuple[RolloutSpec, int]) -> list[dict[str, Any]]:
 
 
 def run_rollouts(
-    spec: RolloutSpec, workers: int = 1, progress: bool = False
+    spec: RolloutSpec,
+    workers: int = 1,
+    progress: bool = False,
+    *,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Every episode of every variant, in (episode, variant) order whatever `workers`."""
+    """Every episode of every variant, in (episode, variant) order whatever `workers` and
+    `executor` ("local": inline for one worker, else spawned processes; "ray": Ray tasks on
+    `ray_address` or ``$RAY_ADDRESS``, else on a local Ray instance; `simbench.executors`)."""
     check_range("workers", workers, 1, 1024)
+    runner = make_executor(executor, workers, address=ray_address)
     validate(spec)
-    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update({k: "1" for k in _THREAD_VARS})  # inherited by the spawned workers
-    try:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, spec.episodes), initializer=_worker_init) as pool:
-            tasks = [(spec, i) for i in range(spec.episodes)]
-            results = []
-            it = pool.imap_unordered(_run_task, tasks)
-            if progress:
-                from tqdm import tqdm
+    tasks = [(spec, i) for i in range(spec.episodes)]
+    it = runner.map_ordered(_run_task, tasks)
+    if progress:
+        from tqdm import tqdm
 
-                it = tqdm(it, total=len(tasks), desc="episodes", unit="ep")
-            for rows in it:
-                results.extend(rows)
-            pool.close()
-            pool.join()
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    order = {name: i for i, (name, _) in enumerate(spec.variants)}
-    results.sort(key=lambda r: (r["episode"], order[r["variant"]]))
-    return results
+        it = tqdm(it, total=len(tasks), desc="episodes", unit="ep")
+    return [row for rows in it for row in rows]
 
 
 def jsonable(obj: Any) -> Any:
