@@ -24,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from _experiment import run, write_config
+from _experiment import cached_json, run, write_config
 
 from simbench.cli_args import parse_param
 
@@ -41,16 +41,15 @@ def dataset(preset: str, out: Path, scenes: int, seed: int, workers: int) -> str
 
 def one_run(job: dict[str, Any]) -> dict[str, Any]:
     out = Path(job["out"])
-    result_path = out / "val_eval.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
-    run(["simbench", "train", "mapper", "--config", job["config"], "--data", job["train"],
-         "--out", str(out), "--seed", str(job["seed"]), "--quiet"]
-        + (["--resume"] if (out / "checkpoints").is_dir() else []))  # fmt: skip
-    text = run(["simbench", "eval", "mapper", str(out), "--data", job["val"], "--json"])
-    result = json.loads(text)
-    result_path.write_text(json.dumps(result, indent=2, sort_keys=True))
-    return result
+
+    def train_and_eval() -> dict[str, Any]:
+        resume = ["--resume"] if (out / "checkpoints").is_dir() else []
+        run(["simbench", "train", "mapper", "--config", job["config"], "--data", job["train"],
+             "--out", str(out), "--seed", str(job["seed"]), "--quiet", *resume])  # fmt: skip
+        return json.loads(run(["simbench", "eval", "mapper", str(out), "--data", job["val"],
+                               "--json"]))  # fmt: skip
+
+    return cached_json(out / "val_eval.json", train_and_eval)
 
 
 def row(result: dict[str, Any]) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from _experiment import run, spread, write_config
+from _experiment import cached_json, run, spread, write_config
 
 from simbench.cli_args import parse_param
 
@@ -61,17 +61,16 @@ METRICS = ("minADE6", "minFDE6", "MR")
 
 def one_run(job: dict[str, Any]) -> dict[str, Any]:
     out = Path(job["out"])
-    result_path = out / "heldout_eval.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
-    run(["simbench", "train", "predictor", "--config", job["config"], "--data", job["train"],
-         "--maps", job["maps_train"], "--out", str(out), "--seed", str(job["seed"]),
-         "--quiet"])  # fmt: skip
-    text = run(["simbench", "eval", "predictor", str(out), "--data", job["heldout"],
-                "--maps", job["maps_heldout"], "--json"])  # fmt: skip
-    result = json.loads(text)
-    result_path.write_text(json.dumps(result, indent=2, sort_keys=True))
-    return result
+
+    def train_and_eval() -> dict[str, Any]:
+        run(["simbench", "train", "predictor", "--config", job["config"], "--data", job["train"],
+             "--maps", job["maps_train"], "--out", str(out), "--seed", str(job["seed"]),
+             "--quiet"])  # fmt: skip
+        text = run(["simbench", "eval", "predictor", str(out), "--data", job["heldout"],
+                    "--maps", job["maps_heldout"], "--json"])  # fmt: skip
+        return json.loads(text)
+
+    return cached_json(out / "heldout_eval.json", train_and_eval)
 
 
 def summarise(results: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:

@@ -106,12 +106,7 @@ RMS_FLOOR = 1e-5  # below this gradient RMS, Adam amplifies rounding noise (see 
 ADAM_STEP = 3.2  # Adam's step bound in units of lr: (1 - beta1) / sqrt(1 - beta2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def torchrun(*args: str | Path, timeout: float = 300) -> subprocess.CompletedProcess:

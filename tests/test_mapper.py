@@ -25,13 +25,7 @@ HEADS = ("det", "iid-laplace", "iid-gauss", "blockdiag", "lrpd", "full")
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the tests are small, and oversubscribed cores slow them badly."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_config(head: str, **kw) -> ModelConfig:

@@ -38,13 +38,7 @@ num_threads = 1
 """
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: the tests are small, and oversubscribed cores slow them badly."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -15,14 +15,7 @@ from simbench.models.predictor import (
 )
 from simbench.models.predictor.model import MapPointEncoder, _FeatureAttention, _MaxOfMixture
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a busy machine, threads waiting for each other dominate."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _scene(b=2, a=6, e=5, n=10, r=4, seed=0) -> tuple[PredictorInput, torch.Tensor]:
