@@ -126,3 +126,22 @@ def test_cli_errors_are_one_line(capsys):
     assert err.startswith("simbench: error: unknown map source 'psychic'") and "\n" not in err
     assert main(["rollout", "--episodes", "0"]) == 2
     assert "--episodes" in capsys.readouterr().err
+
+
+def test_summary_pairs_skip_metrics_missing_in_either_episode() -> None:
+    from types import SimpleNamespace
+
+    from simbench.env.rollout import summarize
+
+    rows = [
+        {"episode": e, "variant": v, "reason": "time_limit", **dict.fromkeys(REPORTED, 1.0)}
+        for e in range(3)
+        for v in ("a", "b")
+    ]
+    rows[1]["forecast_minADE"] = None  # episode 0 of "b" scored no forecast
+    rows[2]["forecast_minADE"] = 3.0  # episode 1 of "a"
+    spec = SimpleNamespace(variants=[("a", None), ("b", None)], seed=0)
+    out = summarize(rows, spec, baseline="a")["variants"]
+    assert out["b"]["metrics"]["forecast_minADE"]["n"] == 2
+    paired = out["b"]["paired_minus_a"]["forecast_minADE"]
+    assert paired["n"] == 2 and paired["mean"] == -1.0  # (1 - 3) and (1 - 1), episode 0 dropped

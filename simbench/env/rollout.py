@@ -219,6 +219,10 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
+def _num(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
+
+
 def summarize(
     results: list[dict[str, Any]], spec: RolloutSpec, baseline: str | None = None
 ) -> dict[str, Any]:
@@ -237,7 +241,7 @@ def summarize(
         rng = np.random.default_rng(spec.seed)
         metrics = {}
         for m in REPORTED:
-            vals = np.array([rows[e][m] for e in sorted(rows)], np.float64)
+            vals = np.array([_num(rows[e][m]) for e in sorted(rows)], np.float64)
             vals = vals[np.isfinite(vals)]
             lo, hi = bootstrap_ci(vals, rng)
             mean = float(vals.mean()) if len(vals) else float("nan")
@@ -247,7 +251,8 @@ def summarize(
             base = table[baseline]
             for m in REPORTED:
                 eps = sorted(set(rows) & set(base))
-                d = np.array([rows[e][m] - base[e][m] for e in eps], np.float64)
+                # None (a metric without data in that episode) drops the pair, as NaN does
+                d = np.array([_num(rows[e][m]) - _num(base[e][m]) for e in eps], np.float64)
                 d = d[np.isfinite(d)]
                 lo, hi = bootstrap_ci(d, rng)
                 paired[m] = {
