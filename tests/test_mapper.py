@@ -153,6 +153,8 @@ def test_config_errors_are_one_line() -> None:
         mapper_config_from_dict({"model": {"d_model": 30, "num_heads": 4}})
     with pytest.raises(ConfigError, match="train.lr"):
         mapper_config_from_dict({"train": {"lr": -1.0}})
+    with pytest.raises(ConfigError, match="model.rank = 11 exceeds 2 \\* model.num_points = 10"):
+        mapper_config_from_dict({"model": {"head": "lrpd", "num_points": 5, "rank": 11}})
 
 
 def test_point_count_mismatch_is_a_data_error(batch: dict) -> None:

@@ -51,6 +51,10 @@ class ModelConfig:
     def __post_init__(self) -> None:
         check_range("model.num_points", self.num_points, 2, 200)
         check_range("model.rank", self.rank, 0, 256)
+        if self.rank > 2 * self.num_points:  # a rank-R factor of a 2N-dim covariance
+            raise ConfigError(
+                f"model.rank = {self.rank} exceeds 2 * model.num_points = {2 * self.num_points}"
+            )
         check_range("model.num_classes", self.num_classes, 1, 64)
         check_range("model.num_queries", self.num_queries, 1, 1000)
         check_range("model.in_channels", self.in_channels, 1, 64)
