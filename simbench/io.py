@@ -2,16 +2,34 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import tempfile
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from simbench.errors import InputFileError
+from simbench.errors import DataError, InputFileError
+
+
+@contextmanager
+def exclusive_dir(root: str | Path, busy: str) -> Iterator[None]:
+    """Hold an advisory lock on the existing directory `root` while the block runs, so that
+    two processes never write it at once; a held lock raises DataError(`busy`)."""
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DataError(busy) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def _umask_mode() -> int:

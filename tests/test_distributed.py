@@ -16,6 +16,7 @@ the learning rate: those coordinates differ by up to a few steps' lr, and change
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import shutil
@@ -172,7 +173,7 @@ def ddp(ws: Path) -> Path:
 
 
 class Killed(Exception):
-    pass
+    """Raised from an epoch hook to stand in for a kill mid-run."""
 
 
 def _kill_after_first_epoch(epoch: int, losses: dict) -> None:
@@ -254,11 +255,9 @@ def _worker(ws: Path) -> None:
         data, p, pdrop = ws / "pdata", ws / "p.toml", ws / "pdrop.toml"
         train_predictor(load_predictor_config(p), data, "gt", ws / "p-ddp")
         train_predictor(load_predictor_config(pdrop), data, "gt", ws / "pdrop-ddp")
-        try:
+        with contextlib.suppress(Killed):  # the stand-in kill after the first epoch
             train_predictor(load_predictor_config(pdrop), data, "gt", ws / "pdrop-killed",
                             on_epoch=_kill_after_first_epoch)  # fmt: skip
-        except Killed:
-            pass
         train_predictor(load_predictor_config(pdrop), data, "gt", ws / "pdrop-killed")
         train_mapper(load_mapper_config(ws / "m.toml"), [ws / "mdata"], ws / "m-resume",
                      seed=int(SEED), resume=True, progress=False)  # fmt: skip

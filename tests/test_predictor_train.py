@@ -143,7 +143,7 @@ def test_same_seed_same_weights(ws: Path, run_gt: Path) -> None:
 
 
 class Killed(Exception):
-    pass
+    """Raised from an epoch hook to stand in for a kill mid-run."""
 
 
 def test_resume_after_a_kill_equals_uninterrupted(ws: Path, run_gt: Path) -> None:

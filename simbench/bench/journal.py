@@ -13,7 +13,6 @@ seed is refused: mixing them would silently combine two experiments.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
@@ -25,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from simbench.errors import DataError, InputFileError
-from simbench.io import atomic_write_json
+from simbench.io import atomic_write_json, exclusive_dir
 
 JOURNAL_NAME = "journal.json"
 JOURNAL_VERSION = 1
@@ -147,15 +146,8 @@ def locked(root: str | Path) -> Iterator[None]:
     benches never write the same one."""
     root = Path(root)
     _check_writable(root)
-    fd = os.open(root, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise DataError(f"another `simbench bench` is running in {root}") from None
+    with exclusive_dir(root, f"another `simbench bench` is running in {root}"):
         yield
-    finally:
-        os.close(fd)
 
 
 def _check_writable(root: Path) -> None:

@@ -11,13 +11,11 @@ not depend on the number of workers, on the executor or on interruptions.
 
 from __future__ import annotations
 
-import fcntl
 import importlib
 import os
 import sys
 import tempfile
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +40,7 @@ from simbench.data.pipeline import ScenePipeline
 from simbench.data.shard import file_sha256, write_shard
 from simbench.errors import ConfigError, DataError, InputFileError
 from simbench.executors import ExecutorError, make_executor
+from simbench.io import exclusive_dir
 from simbench.scenario import Scenario
 
 
@@ -140,7 +139,7 @@ def generate_dataset(
     pipeline = ScenePipeline(scenario)  # validates the whole scenario before touching disk
     fp = fingerprint(pipeline.resolved_config(), scenario.seed)
     root = _prepare_dir(Path(out))
-    with _exclusive(root):
+    with exclusive_dir(root, f"another `simbench generate` is writing to {root}"):
         _remove_stale_temp_files(root)
         previous = _previous_records(root, fp)
         journal = Journal.open(root, fp)
@@ -198,20 +197,6 @@ def _prepare_dir(root: Path) -> Path:
     if entries and not ours & set(entries):
         raise DataError(f"output directory {root} is not empty and holds no simbench dataset")
     return root
-
-
-@contextmanager
-def _exclusive(root: Path) -> Iterator[None]:
-    """Hold an advisory lock on `root` so that two runs never write the same dataset."""
-    fd = os.open(root, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise DataError(f"another `simbench generate` is writing to {root}") from None
-        yield
-    finally:
-        os.close(fd)
 
 
 def _remove_stale_temp_files(root: Path) -> None:

@@ -36,12 +36,15 @@ from simbench.config import check_range
 from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
 from simbench.errors import ConfigError, InputFileError, MissingDependencyError, SimbenchError
 from simbench.roads.source import RoadBuild
-from simbench.traffic.sumo import sumo_angle_to_heading
+from simbench.traffic.sumo import (
+    VEHICLE_CLASS,
+    add_vehicle,
+    passenger_edges,
+    random_route,
+    sumo_angle_to_heading,
+)
 
 EGO_ID = "ego"
-VEHICLE_CLASS = "passenger"
-# Origin/destination draws per background vehicle before it is dropped (disconnected pairs).
-ROUTE_TRIES = 20
 # The ego's route: random legs chained until their free-flow time reaches this many times the
 # episode (queues and the planner's own pace slow it down).
 EGO_ROUTE_MARGIN = 3.0
@@ -177,7 +180,7 @@ class SumoBackend(SimBackend):
         self, ls: Any, rng: np.random.Generator, history_steps: int, episode_s: float
     ) -> list[Frame]:
         cfg: SumoEnvConfig = self.config
-        edges = _passenger_edges(ls)
+        edges = passenger_edges(ls)
         if len(edges) < 2:
             raise InputFileError("the SUMO network needs at least two edges open to passenger cars")
         horizon = cfg.warmup_s + episode_s
@@ -187,13 +190,13 @@ class SumoBackend(SimBackend):
             n_max = int(rate * horizon + 6 * np.sqrt(rate * horizon) + 10)
             departs = np.cumsum(rng.exponential(1.0 / rate, n_max))
             for i, depart in enumerate(departs[departs < horizon]):
-                leg = _random_route(ls, rng, edges)
+                leg = random_route(ls, rng, edges)
                 if leg is not None:
-                    _add_vehicle(ls, f"v{i}", leg[0], float(depart))
+                    add_vehicle(ls, f"v{i}", leg[0], float(depart))
         route: list[str] = []
         travel = 0.0
         for _ in range(EGO_ROUTE_MAX_LEGS):
-            leg = _random_route(ls, rng, edges, route[-1] if route else None)
+            leg = random_route(ls, rng, edges, route[-1] if route else None)
             if leg is None:
                 break
             route += leg[0] if not route else leg[0][1:]
@@ -204,7 +207,7 @@ class SumoBackend(SimBackend):
             raise InputFileError(
                 "found no route for the ego on the SUMO network; is the network connected?"
             )
-        _add_vehicle(ls, EGO_ID, route, max(0.0, cfg.warmup_s - history_steps * DT - 1.0))
+        add_vehicle(ls, EGO_ID, route, max(0.0, cfg.warmup_s - history_steps * DT - 1.0))
         frames: deque[Frame] = deque(maxlen=history_steps + 1)
         warmup = round(cfg.warmup_s / DT)
         limit = warmup + round(_MAX_DEPART_DELAY_S / DT)
@@ -327,43 +330,6 @@ def _libsumo() -> Any:
             "the sumo env backend needs libsumo: pip install libsumo"
         ) from None
     return libsumo
-
-
-def _passenger_edges(ls: Any) -> list[str]:
-    """Sorted ids of the normal edges with at least one lane open to passenger cars."""
-    edges = set()
-    for lane in ls.lane.getIDList():
-        if lane.startswith(":"):
-            continue
-        allowed = ls.lane.getAllowed(lane)
-        if VEHICLE_CLASS in allowed or (
-            not allowed and VEHICLE_CLASS not in ls.lane.getDisallowed(lane)
-        ):
-            edges.add(ls.lane.getEdgeID(lane))
-    return sorted(edges)
-
-
-def _random_route(
-    ls: Any, rng: np.random.Generator, edges: list[str], start: str | None = None
-) -> tuple[list[str], float] | None:
-    """SUMO's fastest route between random distinct edges (from `start` if given) and its
-    free-flow travel time (s), or None when no drawn pair is connected."""
-    for _ in range(ROUTE_TRIES):
-        a = start if start is not None else edges[int(rng.integers(len(edges)))]
-        b = edges[int(rng.integers(len(edges)))]
-        if a == b:
-            continue
-        stage = ls.simulation.findRoute(a, b, vType="DEFAULT_VEHTYPE")
-        if stage.edges:
-            return list(stage.edges), float(stage.travelTime)
-    return None
-
-
-def _add_vehicle(ls: Any, vid: str, route: list[str], depart: float) -> None:
-    ls.route.add(f"r_{vid}", route)
-    ls.vehicle.add(
-        vid, f"r_{vid}", depart=f"{round(depart, 1):.1f}", departLane="best", departSpeed="max"
-    )
 
 
 __all__ = ["EGO_ID", "SumoBackend", "SumoEnvConfig"]

@@ -199,7 +199,7 @@ def _add_demand(
     """Add the long-running trip and the Poisson departures over the whole simulated time.
 
     Returns counts for the scene metadata."""
-    edges = _passenger_edges(ls)
+    edges = passenger_edges(ls)
     if len(edges) < 2:
         raise InputFileError("the SUMO network needs at least two edges open to passenger cars")
     lead = min(warmup_s, LONG_TRIP_LEAD_S)
@@ -213,9 +213,9 @@ def _add_demand(
     departs = departs[departs < horizon]
     added = 0
     for i, depart in enumerate(departs):
-        route = _random_route(ls, rng, edges)
+        route = random_route(ls, rng, edges)
         if route is not None:
-            _add_vehicle(ls, f"v{i}", route[0], depart)
+            add_vehicle(ls, f"v{i}", route[0], depart)
             added += 1
     return {
         "vehicles_requested": len(departs) + 1,
@@ -224,7 +224,7 @@ def _add_demand(
     }
 
 
-def _random_route(
+def random_route(
     ls: Any, rng: np.random.Generator, edges: list[str], start: str | None = None
 ) -> tuple[list[str], float] | None:
     """SUMO's fastest route between random distinct edges (from `start` if given) and its
@@ -248,7 +248,7 @@ def _add_long_trip(
     route: list[str] = []
     total = 0.0
     for _ in range(LONG_TRIP_MAX_LEGS):
-        leg = _random_route(ls, rng, edges, route[-1] if route else None)
+        leg = random_route(ls, rng, edges, route[-1] if route else None)
         if leg is None:
             break
         route += leg[0] if not route else leg[0][1:]
@@ -256,18 +256,18 @@ def _add_long_trip(
         if total >= travel_time:
             break
     if route:
-        _add_vehicle(ls, LONG_TRIP_ID, route, depart)
+        add_vehicle(ls, LONG_TRIP_ID, route, depart)
     return bool(route)
 
 
-def _add_vehicle(ls: Any, vid: str, route: list[str], depart: float) -> None:
+def add_vehicle(ls: Any, vid: str, route: list[str], depart: float) -> None:
     ls.route.add(f"r_{vid}", route)
     ls.vehicle.add(
         vid, f"r_{vid}", depart=f"{round(depart, 1):.1f}", departLane="best", departSpeed="max"
     )
 
 
-def _passenger_edges(ls: Any) -> list[str]:
+def passenger_edges(ls: Any) -> list[str]:
     """Sorted ids of the normal edges with at least one lane open to passenger cars."""
     edges = set()
     for lane in ls.lane.getIDList():
@@ -391,4 +391,13 @@ def choose_ego(tracks: Tracks) -> int:
     return int(order[0])
 
 
-__all__ = ["STEP_LENGTH", "SumoTrafficBackend", "SumoTrafficConfig", "choose_ego"]
+__all__ = [
+    "STEP_LENGTH",
+    "VEHICLE_CLASS",
+    "SumoTrafficBackend",
+    "SumoTrafficConfig",
+    "add_vehicle",
+    "choose_ego",
+    "passenger_edges",
+    "random_route",
+]
