@@ -48,7 +48,10 @@ def _scene(b=2, a=6, e=5, n=10, r=4, seed=0) -> tuple[PredictorInput, torch.Tens
 
 def _double(inp: PredictorInput) -> PredictorInput:
     return PredictorInput(
-        **{k: v.double() if v.is_floating_point() else v for k, v in inp.__dict__.items()}
+        **{
+            k: v.double() if v is not None and v.is_floating_point() else v
+            for k, v in inp.__dict__.items()
+        }
     )
 
 

@@ -121,8 +121,11 @@ def test_train_and_eval_with_gt_maps(ws: Path, run_gt: Path, capsys) -> None:
     res = evaluate(ws, "gt", capsys)
     for key in ("minADE6", "minFDE6", "MR"):
         for table in (res, res["constant_velocity"]):
-            assert set(table[key]) == {"ego", "all"}
-            assert all(np.isfinite(v) and v >= 0 for v in table[key].values())
+            assert set(table[key]) == {"ego", "all", "turning"}
+            assert all(np.isfinite(table[key][w]) and table[key][w] >= 0 for w in ("ego", "all"))
+    # the most probable mode is never better than the best of six; the NLL is finite
+    assert res["minADE1"]["all"] >= res["minADE6"]["all"] - 1e-9
+    assert np.isfinite(res["NLL"]["all"]) and np.isfinite(res["NLL"]["ego"])
     assert res["count"]["all"] > res["count"]["ego"] > 0
     # the test ego drives at constant velocity with a full history: the baseline is exact
     assert res["constant_velocity"]["minADE6"]["ego"] < 1e-3
@@ -204,7 +207,7 @@ def test_mismatched_maps_are_one_line_errors(ws: Path, capsys) -> None:
     err = one_line_error(capsys, "train", "predictor", *p, "--maps", bad)
     assert "N = 10" in err and "N = 20" in err
     for args, message in (
-        ([*p, "--maps", ws / "nope"], "maps must be 'gt' or a mapper export"),
+        ([*p, "--maps", ws / "nope"], "maps must be one of gt, none, observation"),
         ([*p, "--maps", ws / "data"], "is not a mapper export"),
         (["--config", ws / "p.toml", "--data", ws / "nope", "--maps", "gt", "--out", ws / "x"],
          "dataset directory not found"),

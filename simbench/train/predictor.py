@@ -31,12 +31,12 @@ from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.metrics.forecast import ForecastMetrics, constant_velocity_forecast
 from simbench.models.predictor.config import PredictorConfig
 from simbench.models.predictor.data import (
-    GROUND_TRUTH,
+    BUILTIN_MAPS,
     PredictorBatch,
     PredictorDataset,
     collate_predictor,
 )
-from simbench.models.predictor.loss import prediction_loss
+from simbench.models.predictor.loss import prediction_loss, to_local
 from simbench.models.predictor.model import HiVTPredictor
 from simbench.train.checkpoint import (
     latest_checkpoint,
@@ -48,6 +48,7 @@ from simbench.train.distributed import DistContext, check_divisible, current_lau
 from simbench.train.logging import RunLogger
 
 WHO = ("ego", "all")
+SETS = (*WHO, "turning")
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,7 @@ def predictor_dataset(
         min_score=cfg.train.min_score,
         max_agents=m.max_agents,
         uses_lowrank=m.map_uncertainty == "lowrank",
+        invariant=m.map_uncertainty == "invariant",
     )
 
 
@@ -141,7 +143,7 @@ def _threads(n: int) -> Iterator[None]:
 
 
 def _run_record(cfg: PredictorRunConfig, ds: PredictorDataset, maps: str | Path) -> dict:
-    maps_path = str(maps) if str(maps) == GROUND_TRUTH else str(Path(maps).resolve())
+    maps_path = str(maps) if str(maps) in BUILTIN_MAPS else str(Path(maps).resolve())
     return {
         "config": to_dict(cfg),
         "data": str(Path(ds.root).resolve()),
@@ -307,6 +309,17 @@ def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, 
     return model.eval(), cfg, record
 
 
+TURN_THRESHOLD = np.deg2rad(20.0)  # a "map-dependent" agent turns by more than this in 3 s
+
+
+def _mixture_nll(forecast: Any, future: torch.Tensor) -> torch.Tensor:
+    """−log p(future) under the K-mode Laplace mixture, nats per agent: (B, A)."""
+    target = to_local(future, forecast.origin, forecast.heading)[:, :, None]
+    dist = torch.distributions.Laplace(forecast.loc, forecast.scale)
+    log_k = dist.log_prob(target).sum((-1, -2))  # (B, A, K)
+    return -torch.logsumexp(log_k + forecast.logits.log_softmax(-1), -1)
+
+
 def evaluate_predictor(
     model: HiVTPredictor,
     cfg: PredictorRunConfig,
@@ -314,52 +327,87 @@ def evaluate_predictor(
     data: str | Path,
     maps: str | Path,
     batch_size: int = 32,
+    map_shift: float = 0.0,
+    wrong_map: bool = False,
 ) -> dict[str, Any]:
-    """minADE_K / minFDE_K / MR (2 m) for the ego and for all agents, and the same for the
-    constant-velocity baseline (one mode, so its minADE_K is its ADE), on `data` with `maps`.
+    """minADE_K / minFDE_K / MR (2 m), minADE1 / minFDE1 (the most probable mode) and the
+    forecast NLL (nats per agent, the whole 3 s future under the mixture) for the ego, all
+    agents, and the map-dependent subset `turning` (agents whose heading changes by more than
+    20° over the future); plus the constant-velocity baseline (one mode) on the same agents,
+    on `data` with `maps`. map_shift / wrong_map perturb the maps (`perturb.perturb_maps`).
 
     Raises `DataError` when the dataset's N differs from the one the model was trained on.
     """
+    from simbench.models.predictor.perturb import perturb_maps
+
     ds = predictor_dataset(cfg, data, maps)
     if ds.num_points != record["num_points"]:
         raise DataError(
             f"dataset {data} has N = {ds.num_points} points per element but the predictor was "
             f"trained with N = {record['num_points']}"
         )
-    metrics = {(who, what): ForecastMetrics() for who in WHO for what in ("model", "cv")}
+    perturb_maps(ds, shift=map_shift, wrong=wrong_map)
+    metrics = {(who, what): ForecastMetrics() for who in SETS for what in ("model", "cv", "top")}
+    nll: dict[str, list[np.ndarray]] = {who: [] for who in SETS}
     f = cfg.model.future_steps
     with torch.inference_mode():
-        for batch in iterate_batches(ds, batch_size, cfg.model.map_rank):
+        for start in range(0, len(ds), batch_size):
+            items = [ds[i] for i in range(start, min(len(ds), start + batch_size))]
+            batch = collate_predictor(items, cfg.model.map_rank)
             inp = batch.inputs
             b, a = inp.agent_mask.shape
-            modes = model(inp).loc_scene().reshape(b * a, cfg.model.num_modes, f, 2).numpy()
+            out = model(inp)
+            modes = out.loc_scene().reshape(b * a, cfg.model.num_modes, f, 2).numpy()
+            top = out.logits.argmax(-1).reshape(-1).numpy()
+            top_mode = modes[np.arange(b * a), top][:, None]
+            agent_nll = _mixture_nll(out, batch.future).reshape(-1).numpy()
             hist = inp.history.reshape(b * a, -1, 2).numpy()
             cv = constant_velocity_forecast(hist, inp.history_valid.reshape(b * a, -1).numpy(), f)
             fut, fvalid = batch.future.reshape(b * a, f, 2), batch.future_valid.reshape(b * a, f)
             mask = inp.agent_mask.numpy()
             ego = np.zeros_like(mask)
             ego[np.arange(b), batch.ego_index.numpy()] = True
-            for who, sel in (("ego", (ego & mask).reshape(-1)), ("all", mask.reshape(-1))):
+            turn = np.zeros(mask.shape, np.float32)
+            for row, (sample, _) in enumerate(items):
+                if sample.turn is not None:
+                    turn[row, : len(sample.turn)] = sample.turn
+            turning = mask & (turn > TURN_THRESHOLD)
+            full = fvalid.numpy().all(-1)
+            for who, sel in (("ego", ego & mask), ("all", mask), ("turning", turning)):
+                sel = sel.reshape(-1)
                 t, v = fut.numpy()[sel], fvalid.numpy()[sel]
                 metrics[who, "model"].update(modes[sel], t, v)
+                metrics[who, "top"].update(top_mode[sel], t, v)
                 metrics[who, "cv"].update(cv[sel], t, v)
+                nll[who].append(agent_nll[sel & full])
     k = cfg.model.num_modes
 
     def table(what: str) -> dict[str, dict[str, float]]:
-        res = {who: metrics[who, what].compute() for who in WHO}
+        res = {who: metrics[who, what].compute() for who in SETS}
         return {
             f"minADE{k}": {w: r["minADE"] for w, r in res.items()},
             f"minFDE{k}": {w: r["minFDE"] for w, r in res.items()},
             "MR": {w: r["MR"] for w, r in res.items()},
         }
 
+    top_res = {who: metrics[who, "top"].compute() for who in SETS}
+
+    def mean(parts: list[np.ndarray]) -> float:
+        vals = np.concatenate(parts) if parts else np.zeros(0)
+        return float(vals.mean()) if len(vals) else float("nan")
+
     return {
         **table("model"),
+        "minADE1": {w: r["minADE"] for w, r in top_res.items()},
+        "minFDE1": {w: r["minFDE"] for w, r in top_res.items()},
+        "NLL": {w: mean(nll[w]) for w in SETS},
         "constant_velocity": table("cv"),
-        "count": {who: metrics[who, "model"].count for who in WHO},
+        "count": {who: metrics[who, "model"].count for who in SETS},
         "keyframes": len(ds),
         "skipped": ds.skipped,
         "data": str(Path(data).resolve()),
         "maps": str(maps),
         "map_head": ds.map_head,
+        "map_shift": map_shift,
+        "wrong_map": wrong_map,
     }

@@ -10,8 +10,13 @@ from simbench.errors import InputFileError
 
 
 def _check_maps(maps: str) -> str:
-    if maps != "gt" and not Path(maps).is_dir():
-        raise InputFileError(f"maps must be 'gt' or a mapper export directory, got {maps!r}")
+    from simbench.models.predictor.data import BUILTIN_MAPS
+
+    if maps not in BUILTIN_MAPS and not Path(maps).is_dir():
+        raise InputFileError(
+            f"maps must be one of {', '.join(BUILTIN_MAPS)} or a mapper export directory, "
+            f"got {maps!r}"
+        )
     return maps
 
 
@@ -48,7 +53,9 @@ def _eval(args: argparse.Namespace) -> int:
     model, cfg, record = load_predictor(args.run)
     data = _check_data(args.data or record["data"])
     maps = _check_maps(args.maps or record["maps"])
-    result = evaluate_predictor(model, cfg, record, data, maps)
+    result = evaluate_predictor(
+        model, cfg, record, data, maps, map_shift=args.map_shift, wrong_map=args.wrong_map
+    )
     if args.json:
         print(json.dumps(result, sort_keys=True))
         return 0
@@ -69,7 +76,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = train.add_parser("predictor", help="train the HiVT-style predictor on frozen maps")
     p.add_argument("--config", required=True, help="models/predictor-<variant>.toml")
     p.add_argument("--data", required=True, help="dataset directory (simbench generate)")
-    p.add_argument("--maps", required=True, help="'gt' or a `simbench export mapper` directory")
+    p.add_argument(
+        "--maps",
+        required=True,
+        help="gt, none, observation, observation-diag or a `simbench export mapper` directory",
+    )
     p.add_argument("--out", required=True, help="run directory (resumes if it exists)")
     p.add_argument("--epochs", type=int, help="override train.epochs")
     p.add_argument("--seed", type=int, help="override train.seed")
@@ -81,4 +92,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--data", help="dataset to evaluate on (default: the training data)")
     e.add_argument("--maps", help="maps for that dataset (default: the training maps)")
     e.add_argument("--json", action="store_true", help="print JSON")
+    e.add_argument("--map-shift", type=float, default=0.0, help="move the map left by M metres")
+    e.add_argument(
+        "--wrong-map", action="store_true", help="give each keyframe another scene's map"
+    )
     e.set_defaults(func=_eval)

@@ -7,7 +7,14 @@ from dataclasses import dataclass
 from simbench.config import check_choice, check_range
 from simbench.errors import ConfigError
 
-MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank")
+MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank", "invariant")
+MAP_ENCODERS = ("pooled", "segments")
+# What each encoder can read: the pooled encoder rotates raw features into agent frames, the
+# segment encoder reads the rotation-invariant covariance features of `map_features`.
+_ENCODER_UNCERTAINTY = {
+    "pooled": ("none", "diag", "full2x2", "lowrank"),
+    "segments": ("none", "invariant"),
+}
 CONFIDENCE_MODES = ("film", "concat", "none")
 
 
@@ -25,7 +32,14 @@ class PredictorConfig:
     map_rank: R, rank of the map low-rank factors carried per point (features 5 + 2R); an
         LRPD mapper's export must have exactly this rank (6, the default mapper's).
     map_uncertainty: which map uncertainty enters the point features: "none" (means only),
-        "diag" (σ²x, σ²y), "full2x2" (plus the x–y covariance), "lowrank" (plus l_x, l_y).
+        "diag" (σ²x, σ²y), "full2x2" (plus the x–y covariance), "lowrank" (plus l_x, l_y) —
+        these with the pooled encoder; "invariant" (the gauge- and rotation-invariant
+        features of `map_features`: tangent/normal deviations and neighbour correlations)
+        with the segment encoder.
+    map_encoder: "pooled" (one linear layer per point, max over points: the first version,
+        which loses the order of the points) or "segments" (HiVT-style: per point its
+        position, the vector to the next point and its index along the element, in the
+        agent's frame, through a two-layer MLP before the max over points).
     confidence: how the element's class confidence enters: FiLM, concatenation, or not.
     map_embed_dim: D_e, width of the map point embedding (128 in the paper).
     max_agents: agents per scene given to the model — the ego and its nearest neighbours
@@ -44,6 +58,7 @@ class PredictorConfig:
     map_uncertainty: str = "lowrank"
     confidence: str = "film"
     map_embed_dim: int = 128
+    map_encoder: str = "pooled"
     dropout: float = 0.1
     max_agents: int = 32
 
@@ -64,6 +79,13 @@ class PredictorConfig:
         check_range("predictor.map_rank", self.map_rank, 0, 256)
         check_choice("predictor.map_uncertainty", self.map_uncertainty, MAP_UNCERTAINTY)
         check_choice("predictor.confidence", self.confidence, CONFIDENCE_MODES)
+        check_choice("predictor.map_encoder", self.map_encoder, MAP_ENCODERS)
+        allowed = _ENCODER_UNCERTAINTY[self.map_encoder]
+        if self.map_uncertainty not in allowed:
+            raise ConfigError(
+                f"predictor.map_uncertainty = {self.map_uncertainty!r} does not work with "
+                f"predictor.map_encoder = {self.map_encoder!r}; allowed: {', '.join(allowed)}"
+            )
         check_range("predictor.map_embed_dim", self.map_embed_dim, 8, 1024)
         check_range("predictor.dropout", self.dropout, 0.0, 0.9)
         check_range("predictor.max_agents", self.max_agents, 1, 1024)

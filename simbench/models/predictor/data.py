@@ -30,11 +30,23 @@ from simbench.data.keyframe import Keyframe
 from simbench.data.manifest import MANIFEST_NAME
 from simbench.data.reader import Dataset, open_dataset
 from simbench.errors import DataError, InputFileError, SimbenchError
+from simbench.geometry import wrap_angle
 from simbench.io import load_npz
 from simbench.models.predictor.inputs import PredictorInput
+from simbench.models.predictor.map_features import (
+    INVARIANT_DIM,
+    diagonal_only,
+    invariant_features,
+)
 from simbench.uncertainty import HEADS
 
 GROUND_TRUTH = "gt"
+NO_MAP = "none"
+# The corruptor's observation as the map: its means with the exact Σ_true, or with only the
+# diagonal of Σ_true (the iid version of the same noise) — oracle uncertainty, no mapper.
+OBSERVATION = "observation"
+OBSERVATION_DIAG = "observation-diag"
+BUILTIN_MAPS = (GROUND_TRUTH, NO_MAP, OBSERVATION, OBSERVATION_DIAG)
 SKIP_REASONS = ("no_agents", "no_current_state")
 
 
@@ -45,6 +57,8 @@ class MapEstimate:
     classes: (E,) int64; scores: (E,) float32, confidence in [0, 1];
     mean: (E, N, 2) float32, metres; point_cov: (E, N, 2, 2) float32, m², per-point marginals;
     lowrank: (E, N, 2, R') float32, metres, rows of √κ·L (R' = 0 for heads without a factor).
+    invariant: (E, N, 6) float32 or None (zero) — the gauge- and rotation-invariant covariance
+        features of `map_features`.
     """
 
     classes: np.ndarray
@@ -52,6 +66,42 @@ class MapEstimate:
     mean: np.ndarray
     point_cov: np.ndarray
     lowrank: np.ndarray
+    invariant: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, num_points: int) -> MapEstimate:
+        """No map at all: what history alone predicts."""
+        n = num_points
+        return cls(
+            classes=np.zeros(0, np.int64),
+            scores=np.zeros(0, np.float32),
+            mean=np.zeros((0, n, 2), np.float32),
+            point_cov=np.zeros((0, n, 2, 2), np.float32),
+            lowrank=np.zeros((0, n, 2, 0), np.float32),
+        )
+
+    @classmethod
+    def from_covariance(
+        cls, classes: np.ndarray, mean: np.ndarray, cov: np.ndarray, scores: np.ndarray
+    ) -> MapEstimate:
+        """A Gaussian map: means (E, N, 2) m and dense covariances (E, 2N, 2N) m²."""
+        e, n = mean.shape[:2]
+        blocks = np.asarray(cov).reshape(e, n, 2, n, 2)[:, np.arange(n), :, np.arange(n)]
+        return cls(
+            classes=np.asarray(classes, np.int64),
+            scores=np.asarray(scores, np.float32),
+            mean=np.asarray(mean, np.float32),
+            point_cov=np.ascontiguousarray(blocks.transpose(1, 0, 2, 3), np.float32),
+            lowrank=np.zeros((e, n, 2, 0), np.float32),
+            invariant=invariant_features(mean, cov),
+        )
+
+    @classmethod
+    def observation(cls, kf: Keyframe, diagonal: bool = False) -> MapEstimate:
+        """The corruptor's observation of `kf` with its exact Σ_true (or only its diagonal)."""
+        cov = diagonal_only(kf.obs_cov) if diagonal else kf.obs_cov
+        scores = np.ones(len(kf.obs_classes), np.float32)
+        return cls.from_covariance(kf.obs_classes, kf.obs_points, cov, scores)
 
     @classmethod
     def ground_truth(cls, classes: np.ndarray, points: np.ndarray) -> MapEstimate:
@@ -72,7 +122,9 @@ class AgentSample:
 
     history: (A, H, 2) float32 metres, the current step last; history_valid: (A, H) bool;
     heading: (A,) float32 radians, current yaw; future: (A, F, 2) float32 metres;
-    future_valid: (A, F) bool; ego_index: the ego's row; frame_id: "<scene>-<step>".
+    future_valid: (A, F) bool; ego_index: the ego's row; frame_id: "<scene>-<step>";
+    turn: (A,) float32 radians, |heading change| from now to the last valid future step (0
+    without one) — agents that turn are the ones whose future needs the map.
     """
 
     frame_id: str
@@ -82,6 +134,7 @@ class AgentSample:
     future: np.ndarray
     future_valid: np.ndarray
     ego_index: int
+    turn: np.ndarray | None = None
 
     @classmethod
     def from_keyframe(cls, kf: Keyframe, max_agents: int, history: int, future: int):
@@ -93,6 +146,10 @@ class AgentSample:
         dist[kf.ego_agent_index] = -1.0  # the ego first, valid or not
         count = int(current.sum()) + (not current[kf.ego_agent_index])
         keep = np.sort(np.argsort(dist, kind="stable")[: min(max_agents, count)])
+        fut_valid = kf.agents_future_valid[keep, :future]
+        last = np.where(fut_valid.any(1), fut_valid.shape[1] - 1 - fut_valid[:, ::-1].argmax(1), -1)
+        yaw_end = kf.agents_future[keep, np.maximum(last, 0), 2]
+        turn = np.abs(wrap_angle(yaw_end - kf.agents_history[keep, -1, 2]))
         return cls(
             frame_id=kf.frame_id,
             history=kf.agents_history[keep, -history:, :2].astype(np.float32),
@@ -101,6 +158,7 @@ class AgentSample:
             future=kf.agents_future[keep, :future, :2].astype(np.float32),
             future_valid=kf.agents_future_valid[keep, :future],
             ego_index=int(np.flatnonzero(keep == kf.ego_agent_index)[0]),
+            turn=np.where(last >= 0, turn, 0.0).astype(np.float32),
         )
 
 
@@ -116,8 +174,9 @@ class PredictionStore:
     Attributes: head, num_points (N), rank (R, 0 for heads without a low-rank factor), kappa.
     """
 
-    def __init__(self, root: str | Path, min_score: float = 0.3) -> None:
+    def __init__(self, root: str | Path, min_score: float = 0.3, invariant: bool = False) -> None:
         self.root = Path(root)
+        self.invariant = invariant
         path = self.root / MANIFEST_NAME
         if not path.is_file():
             raise InputFileError(f"no mapper predictions at {self.root} (manifest.json missing)")
@@ -180,7 +239,13 @@ class PredictionStore:
                     f"shape {arrays['mean'].shape}, expected (F, Q, {n}, 2)"
                 )
             try:
-                dist = self._cls.from_raw(raw, 2 * n, rank=self._rank_raw, kappa=self.kappa)
+                dist = self._cls.from_raw(
+                    raw,
+                    2 * n,
+                    rank=self._rank_raw,
+                    kappa=self.kappa,
+                    floor=self.manifest.get("floor"),
+                )
             except SimbenchError as exc:  # the head's own checks: shapes, non-finite values
                 raise DataError(
                     f"cannot rebuild {self.head} maps from {self.root}: {exc}"
@@ -206,12 +271,21 @@ class PredictionStore:
         scores = s["scores"][row]  # (Q, C)
         best = scores.max(-1)
         keep = best >= self.min_score
+        mean = s["mean"][row][keep].astype(np.float32)
+        inv = None
+        if self.invariant:  # from this keyframe's dense Σ (2N × 2N per element: small)
+            raw = torch.from_numpy(s["raw"][row][keep]).double()
+            dist = self._cls.from_raw(
+                raw, 2 * self.num_points, rank=self._rank_raw, kappa=self.kappa
+            )
+            inv = invariant_features(mean, dist.covariance().numpy())
         return MapEstimate(
             classes=scores.argmax(-1)[keep].astype(np.int64),
             scores=best[keep].astype(np.float32),
-            mean=s["mean"][row][keep].astype(np.float32),
+            mean=mean,
             point_cov=s["cov"][row][keep],
             lowrank=s["lowrank"][row][keep],
+            invariant=inv,
         )
 
 
@@ -237,12 +311,14 @@ class PredictorDataset(torch.utils.data.Dataset):
         min_score: float = 0.3,
         max_agents: int = 32,
         uses_lowrank: bool = True,
+        invariant: bool = False,
     ) -> None:
         ds = data if isinstance(data, Dataset) else open_dataset(data)
         self.root = ds.root
         self.num_points = ds.num_points
-        store = None if str(maps) == GROUND_TRUTH else PredictionStore(maps, min_score)
-        self.map_head = GROUND_TRUTH if store is None else store.head
+        builtin = str(maps) in BUILTIN_MAPS
+        store = None if builtin else PredictionStore(maps, min_score, invariant)
+        self.map_head = str(maps) if store is None else store.head
         self.map_rank_in = 0 if store is None else store.rank
         if store is not None:
             store.check_dataset(ds)
@@ -264,8 +340,12 @@ class PredictorDataset(torch.utils.data.Dataset):
                 self.skipped["no_current_state"] += 1
                 continue
             sample = AgentSample.from_keyframe(kf, max_agents, history_steps + 1, future_steps)
-            if store is None:
+            if str(maps) == GROUND_TRUTH:
                 est = MapEstimate.ground_truth(kf.gt_classes, kf.gt_points)
+            elif str(maps) == NO_MAP:
+                est = MapEstimate.empty(ds.num_points)
+            elif str(maps) in (OBSERVATION, OBSERVATION_DIAG):
+                est = MapEstimate.observation(kf, diagonal=str(maps) == OBSERVATION_DIAG)
             else:
                 est = store.get(kf.frame_id)
             self.items.append((sample, est))
@@ -290,6 +370,12 @@ def _check_steps(root: Path, kf: Keyframe, history_steps: int, future_steps: int
             f"dataset {root} has {h - 1} history and {f} future steps per agent, the predictor "
             f"needs {history_steps} and {future_steps} (predictor.history_steps/future_steps)"
         )
+
+
+def _invariant(m: MapEstimate) -> np.ndarray:
+    if m.invariant is not None:
+        return m.invariant
+    return np.zeros((*m.mean.shape[:2], INVARIANT_DIM), np.float32)
 
 
 def _pad(arrays: Sequence[np.ndarray], fill: float = 0.0) -> np.ndarray:
@@ -337,6 +423,7 @@ def collate_predictor(
         map_score=torch.from_numpy(_pad([m.scores for m in maps])),
         map_class=torch.from_numpy(_pad([m.classes for m in maps])),
         map_mask=torch.from_numpy(_pad([np.ones(len(m.classes), bool) for m in maps], False)),
+        map_invariant=torch.from_numpy(_pad([_invariant(m) for m in maps])),
     )
     return PredictorBatch(
         inputs=inputs,

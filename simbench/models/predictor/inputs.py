@@ -23,6 +23,8 @@ class PredictorInput:
     map_score: (B, E) float in [0, 1] — the element's confidence for its class.
     map_class: (B, E) int64 — class index (0..3).
     map_mask: (B, E) bool — real elements.
+    map_invariant: (B, E, N, 6) float or None — the rotation- and gauge-invariant covariance
+        features of `simbench.models.predictor.map_features` (None: all zero, a certain map).
     """
 
     history: torch.Tensor
@@ -35,9 +37,11 @@ class PredictorInput:
     map_score: torch.Tensor
     map_class: torch.Tensor
     map_mask: torch.Tensor
+    map_invariant: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> PredictorInput:
-        return PredictorInput(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        moved = {f.name: getattr(self, f.name) for f in fields(self)}
+        return PredictorInput(**{k: v if v is None else v.to(device) for k, v in moved.items()})
 
     def transformed(self, rotation: float, translation: tuple[float, float]) -> PredictorInput:
         """The same scene rotated by `rotation` radians and then translated (for invariance
@@ -56,4 +60,5 @@ class PredictorInput:
             map_score=self.map_score,
             map_class=self.map_class,
             map_mask=self.map_mask,
+            map_invariant=self.map_invariant,  # invariant by construction
         )

@@ -33,6 +33,7 @@ from torch.nn import functional as F
 
 from simbench.models.predictor.config import PredictorConfig
 from simbench.models.predictor.inputs import PredictorInput
+from simbench.models.predictor.segments import SegmentMapEncoder
 
 
 @dataclass(frozen=True)
@@ -302,7 +303,8 @@ class HiVTPredictor(nn.Module):
             _TemporalLayer(d, cfg.num_heads, cfg.dropout) for _ in range(cfg.temporal_layers)
         )
         self.temporal_norm = nn.LayerNorm(d)
-        self.map_encoder = MapPointEncoder(cfg)
+        pooled = cfg.map_encoder == "pooled"
+        self.map_encoder = MapPointEncoder(cfg) if pooled else SegmentMapEncoder(cfg)
         self.null_map = nn.Parameter(torch.zeros(d))
         self.al = _FeatureAttention(d, cfg.num_heads, cfg.dropout)
         self.edge = _mlp(4, d)

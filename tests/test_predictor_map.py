@@ -1,0 +1,164 @@
+"""The map side of the predictor: invariant covariance features, the lane-segment encoder,
+oracle and perturbed maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from simbench.errors import ConfigError
+from simbench.models.predictor import HiVTPredictor, PredictorConfig, PredictorInput
+from simbench.models.predictor.data import AgentSample, MapEstimate, PredictorDataset
+from simbench.models.predictor.map_features import (
+    INVARIANT_DIM,
+    diagonal_only,
+    invariant_features,
+)
+from simbench.models.predictor.perturb import perturb_maps
+from tests.test_predictor_model import _double, _scene
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _line(n: int = 12, angle: float = 0.4) -> np.ndarray:
+    s = np.linspace(0.0, 30.0, n)
+    return np.stack([s * np.cos(angle) + 3.0, s * np.sin(angle) - 2.0], -1)[None]
+
+
+def _rot(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def test_invariant_features_ignore_the_factor_gauge_and_scene_rotation():
+    rng = np.random.default_rng(0)
+    n, r = 12, 4
+    mean = _line(n)
+    factor = rng.normal(size=(2 * n, r)) * 0.3
+    q, _ = np.linalg.qr(rng.normal(size=(r, r)))
+    d = np.diag(rng.uniform(0.01, 0.05, 2 * n))
+    a = invariant_features(mean, (d + factor @ factor.T)[None])
+    b = invariant_features(mean, (d + (factor @ q) @ (factor @ q).T)[None])
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    # rotating the scene rotates means and covariance; the features do not move
+    rot = np.kron(np.eye(n), _rot(1.3))
+    moved = mean @ _rot(1.3).T + np.array([50.0, -7.0])
+    c = invariant_features(moved, (rot @ (d + factor @ factor.T) @ rot.T)[None])
+    np.testing.assert_allclose(a, c, atol=1e-5)
+    assert a.shape == (1, n, INVARIANT_DIM) and np.abs(a).max() > 0.05
+
+
+def test_invariant_features_of_known_structures():
+    n = 10
+    mean = _line(n, angle=0.0)  # along x: tangent x, normal y
+    assert not invariant_features(mean, np.zeros((1, 2 * n, 2 * n))).any()  # a certain map
+    iid = invariant_features(mean, 0.04 * np.eye(2 * n)[None])[0]
+    np.testing.assert_allclose(iid[:, :2], 0.2, atol=1e-6)  # s_t, s_n
+    np.testing.assert_allclose(iid[:, 2:], 0.0, atol=1e-6)  # no correlation anywhere
+    rigid = np.zeros((2 * n, 1))
+    rigid[1::2] = 0.5  # every point moved together along the normal (y)
+    feats = invariant_features(mean, (rigid @ rigid.T + 1e-6 * np.eye(2 * n))[None])[0]
+    np.testing.assert_allclose(feats[:, 3], 1.0, atol=1e-3)  # ρ_nn(1)
+    np.testing.assert_allclose(feats[:, 5], 1.0, atol=1e-3)  # ρ_nn(5)
+    np.testing.assert_allclose(feats[:, 4], 0.0, atol=1e-6)  # no tangent correlation
+    full = rigid @ rigid.T + 0.01 * np.eye(2 * n)
+    assert np.allclose(np.diag(diagonal_only(full[None])[0]), np.diag(full))
+    assert not invariant_features(mean, diagonal_only(full[None]))[0][:, 3:].any()
+
+
+def _segments(**kw) -> PredictorConfig:
+    base = dict(embed_dim=32, num_heads=4, temporal_layers=2, global_layers=1, map_rank=4)
+    return PredictorConfig(**{**base, "map_encoder": "segments", **kw})
+
+
+def _with_invariant(inp: PredictorInput, seed: int = 1) -> PredictorInput:
+    g = torch.Generator().manual_seed(seed)
+    inv = torch.rand(*inp.map_mean.shape[:3], INVARIANT_DIM, generator=g, dtype=inp.map_mean.dtype)
+    return PredictorInput(**{**inp.__dict__, "map_invariant": inv})
+
+
+@pytest.mark.parametrize("uncertainty", ["none", "invariant"])
+def test_segment_encoder_forecasts_invariant_to_scene_motion(uncertainty):
+    torch.manual_seed(0)
+    model = HiVTPredictor(_segments(map_uncertainty=uncertainty)).double().eval()
+    inp = _with_invariant(_double(_scene()[0]))
+    with torch.no_grad():
+        a = model(inp)
+        b = model(inp.transformed(2.1, (123.0, -45.0)))
+    assert torch.allclose(a.loc, b.loc, atol=1e-4)
+    assert torch.allclose(a.logits, b.logits, atol=1e-4)
+
+
+def test_segment_encoder_reads_direction_and_uncertainty_features():
+    torch.manual_seed(0)
+    model = HiVTPredictor(_segments(map_uncertainty="invariant")).eval()
+    inp = _with_invariant(_scene()[0])
+    reversed_map = PredictorInput(**{**inp.__dict__, "map_mean": inp.map_mean.flip(2)})
+    quiet = PredictorInput(**{**inp.__dict__, "map_invariant": None})
+    with torch.no_grad():
+        base = model(inp).loc
+        assert not torch.allclose(base, model(reversed_map).loc, atol=1e-5)  # order matters
+        assert not torch.allclose(base, model(quiet).loc, atol=1e-5)
+    blind = HiVTPredictor(_segments(map_uncertainty="none")).eval()
+    with torch.no_grad():  # without invariant features the features are not read at all
+        assert torch.equal(blind(inp).loc, blind(quiet).loc)
+
+
+def test_segment_encoder_rejects_frame_dependent_uncertainty():
+    with pytest.raises(ConfigError, match="map_encoder"):
+        _segments(map_uncertainty="lowrank")
+    with pytest.raises(ConfigError, match="map_encoder"):
+        PredictorConfig(map_uncertainty="invariant")  # the pooled encoder cannot read it
+    with pytest.raises(ConfigError, match="map_encoder"):
+        PredictorConfig(map_encoder="graph")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from simbench.data.generate import generate_dataset
+    from tests.test_data_sources import tiny_scenario
+
+    root = tmp_path_factory.mktemp("predmap")
+    generate_dataset(tiny_scenario(scenes=2, duration_s=8.0), root / "data", progress=False)
+    return root / "data"
+
+
+def _items(data, maps: str) -> PredictorDataset:
+    return PredictorDataset(data, maps, 4, 20, 30, invariant=True)
+
+
+def test_builtin_maps_and_perturbations(dataset):
+    from simbench.data import open_dataset
+
+    ds = open_dataset(dataset)
+    kf = ds[0]
+    none, gt = _items(dataset, "none"), _items(dataset, "gt")
+    obs, diag = _items(dataset, "observation"), _items(dataset, "observation-diag")
+    assert all(len(m.classes) == 0 for _, m in none.items)
+    est = obs.items[0][1]
+    np.testing.assert_allclose(est.mean, kf.obs_points, atol=1e-5)
+    first = kf.obs_cov[0]
+    np.testing.assert_allclose(est.point_cov[0, 3], first[6:8, 6:8], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(diag.items[0][1].mean, est.mean)
+    assert np.abs(est.invariant[..., 3]).max() > 0.1  # Σ_true is correlated along the line
+    assert not diag.items[0][1].invariant[..., 3:].any()  # diag Σ_true: no correlation
+    assert isinstance(gt.items[0][0], AgentSample) and gt.items[0][0].turn is not None
+
+    before = [m.mean.copy() for _, m in gt.items]
+    perturb_maps(gt, shift=3.5)
+    np.testing.assert_allclose(gt.items[0][1].mean[..., 1], before[0][..., 1] + 3.5, atol=1e-5)
+    np.testing.assert_allclose(gt.items[0][1].mean[..., 0], before[0][..., 0])
+    wrong = _items(dataset, "gt")
+    scenes = [s.frame_id.split("-")[0] for s, _ in wrong.items]
+    perturb_maps(wrong, wrong=True)
+    for i, (_, m) in enumerate(wrong.items):
+        j = next(
+            k for k, b in enumerate(before) if b.shape == m.mean.shape and np.array_equal(b, m.mean)
+        )
+        assert scenes[j] != scenes[i]
+
+
+def test_empty_map_estimate():
+    est = MapEstimate.empty(20)
+    assert est.mean.shape == (0, 20, 2) and est.invariant is None
