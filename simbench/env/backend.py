@@ -67,6 +67,8 @@ class SimBackend(ABC):
 
     def __init__(self, config: Any) -> None:
         self.config = config
+        # Facts about the last `start` that reset() adds to its info (e.g. traffic redraws).
+        self.start_info: dict[str, Any] = {}
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SimBackend:

@@ -189,7 +189,7 @@ class ClosedLoopEnv(gym.Env):
         self._route = self._plan_route(lane)
         obs, _ = self._observe(current, lane)
         self._state = "running"
-        return obs, {"time_s": 0.0, "road_seed": road_seed}
+        return obs, {"time_s": 0.0, "road_seed": road_seed, **self._backend.start_info}
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self._state != "running":

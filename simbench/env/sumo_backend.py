@@ -14,12 +14,15 @@ SUMO 1.28 segfaults when a vehicle moved this way leaves the network with traffi
 (`_on_network`). SUMO's own collision handling is off (``--collision.action none``); the env
 scores collisions itself.
 
-libsumo runs one simulation per process (a C++ singleton). A backend holds it from `start`
-until `close` (or the next `start`); starting while another simulation is loaded in the process
-(another env, a scene simulation) raises `SimbenchError`. Run several envs in separate
-processes — `simbench rollout --workers` does. libsumo is in-process: no child process exists to
-leak, and `close` frees the simulation; if it is closed behind the backend's back, the next
-`step` raises `SimulatorError` and the next `start` begins a fresh simulation.
+Interface (``traffic.interface``, `simbench.traffic.sumo_connection`): ``libsumo`` (the
+default) runs SUMO in this process, one simulation per process (a C++ singleton): a backend
+holds it from `start` until `close` (or the next `start`), and starting while another
+simulation is loaded in the process (another env, a scene simulation) raises `SimbenchError`;
+run several envs in separate processes — `simbench rollout --workers` does. ``traci`` runs the
+same calls against a SUMO child process: any number of envs per process, and a SUMO crash is a
+`SimulatorError` in the next `step` instead of the death of the process. Either way, a
+simulation that failed or was closed behind the backend's back makes the next `step` raise
+`SimulatorError`, and the next `start` begins a fresh simulation (a fresh child for traci).
 """
 
 from __future__ import annotations
@@ -34,14 +37,22 @@ import numpy as np
 
 from simbench.config import check_range
 from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
-from simbench.errors import ConfigError, InputFileError, MissingDependencyError, SimbenchError
+from simbench.errors import ConfigError, InputFileError, SimbenchError
 from simbench.roads.source import RoadBuild
 from simbench.traffic.sumo import (
+    ROUTE_TRIES,
     VEHICLE_CLASS,
     add_vehicle,
     passenger_edges,
     random_route,
     sumo_angle_to_heading,
+)
+from simbench.traffic.sumo_connection import (
+    SumoConnection,
+    SumoStartError,
+    check_interface,
+    libsumo_module,
+    start_sumo,
 )
 
 EGO_ID = "ego"
@@ -53,6 +64,14 @@ EGO_ROUTE_MAX_LEGS = 50
 _INVALID = -1e9
 # The ego may wait at its departure (a blocked lane) at most this long past the warm-up.
 _MAX_DEPART_DELAY_S = 30.0
+# Traffic draws tried per reset before giving up (each continues the reset's traffic rng).
+MAX_DRAWS = 5
+
+
+class _Redraw(Exception):
+    """This traffic draw cannot start an episode (no ego route, the ego blocked); the next
+    draw from the same rng may."""
+
 
 # The backend holding this process's libsumo (weak: a backend dropped without close() closes
 # its simulation when collected, and does not block the next one).
@@ -63,15 +82,12 @@ def _owner() -> SumoBackend | None:
     return _ACTIVE() if _ACTIVE is not None else None
 
 
-def _release_libsumo(ls: Any) -> None:
-    """Close this process's libsumo simulation (if still loaded) and free the slot."""
+def _release(conn: SumoConnection) -> None:
+    """Close `conn` (if still running); a libsumo one also frees this process's slot."""
     global _ACTIVE
-    _ACTIVE = None
-    try:
-        if ls.simulation.isLoaded():
-            ls.close()
-    except (ls.TraCIException, ls.FatalTraCIError):
-        pass  # already gone
+    if conn.interface == "libsumo":
+        _ACTIVE = None
+    conn.close()
 
 
 @dataclass(frozen=True)
@@ -84,12 +100,15 @@ class SumoEnvConfig:
     time_to_teleport: SUMO's --time-to-teleport, seconds; -1 disables teleports.
     lane_change_duration: seconds a lane change of the traffic takes (SUMO's
         --lanechange.duration); 0 makes them one-step jumps of a lane width.
+    interface: ``libsumo`` (in this process, fastest) or ``traci`` (SUMO in a child process:
+        survives SUMO crashes, several envs per process); see the module docstring.
     """
 
     insertion_rate: float = 0.5
     warmup_s: float = 10.0
     time_to_teleport: float = -1.0
     lane_change_duration: float = 3.0
+    interface: str = "libsumo"
 
     def __post_init__(self) -> None:
         p = "traffic.sumo"
@@ -98,6 +117,7 @@ class SumoEnvConfig:
         if self.time_to_teleport != -1.0:
             check_range(f"{p}.time_to_teleport", self.time_to_teleport, 0.0, 3600.0, lo_open=True)
         check_range(f"{p}.lane_change_duration", self.lane_change_duration, 0.0, 10.0)
+        check_interface(f"{p}.interface", self.interface)
 
 
 @ENV_BACKENDS.register("sumo")
@@ -110,7 +130,7 @@ class SumoBackend(SimBackend):
 
     def __init__(self, config: SumoEnvConfig) -> None:
         super().__init__(config)
-        self._ls: Any = None
+        self._ls: SumoConnection | None = None
         self._release: weakref.finalize | None = None
         self._ids: dict[str, int] = {}
         self._size = np.array([5.0, 1.8])
@@ -119,7 +139,6 @@ class SumoBackend(SimBackend):
     def start(
         self, build: RoadBuild, rng: np.random.Generator, history_steps: int, episode_s: float
     ) -> list[Frame]:
-        global _ACTIVE
         cfg: SumoEnvConfig = self.config
         if build.sumo_net_file is None:
             raise ConfigError(
@@ -134,13 +153,38 @@ class SumoBackend(SimBackend):
                 f"traffic.sumo.warmup_s = {cfg.warmup_s} must be at least history_s + 1 = "
                 f"{history_s + 1.0:g} s (SUMO drives the ego through the history window)"
             )
-        ls = _libsumo()
         self.close()
-        if _owner() is not None or ls.simulation.isLoaded():
+        if cfg.interface == "libsumo" and (
+            _owner() is not None or libsumo_module().simulation.isLoaded()
+        ):
             raise SimbenchError(
                 "libsumo already runs a simulation in this process (another env or scene); "
-                "libsumo allows one per process: close it first or use separate processes"
+                "libsumo allows one per process: close it first, use separate processes or "
+                "traffic.interface = 'traci'"
             )
+        reasons = []
+        for _ in range(MAX_DRAWS):
+            try:
+                frames = self._start_once(net, rng, history_steps, episode_s)
+            except _Redraw as exc:
+                reasons.append(str(exc))
+                continue
+            self.start_info = {"traffic_redraws": len(reasons)}
+            if reasons:
+                self.start_info["traffic_redraw_reasons"] = reasons
+            return frames
+        raise SimulatorError(
+            f"no traffic draw out of {MAX_DRAWS} could start an episode ({reasons[-1]}); "
+            "is the network connected, is traffic.sumo.insertion_rate too high?"
+        )
+
+    def _start_once(
+        self, net: Path, rng: np.random.Generator, history_steps: int, episode_s: float
+    ) -> list[Frame]:
+        """One traffic draw from `rng`: start SUMO and warm up; `_Redraw` (SUMO closed) when
+        this draw cannot start an episode, so that the next draw continues the same stream."""
+        global _ACTIVE
+        cfg: SumoEnvConfig = self.config
         cmd = [
             "sumo",
             "--net-file",
@@ -163,21 +207,25 @@ class SumoBackend(SimBackend):
             "true",
         ]
         try:
-            ls.start(cmd)
-        except (ls.TraCIException, ls.FatalTraCIError) as exc:
+            ls = start_sumo(cfg.interface, cmd)
+        except SumoStartError as exc:
             raise InputFileError(f"SUMO cannot load network {net}: {exc}") from None
         self._ls = ls
-        _ACTIVE = weakref.ref(self)
-        self._release = weakref.finalize(self, _release_libsumo, ls)
+        if ls.interface == "libsumo":
+            _ACTIVE = weakref.ref(self)
+        self._release = weakref.finalize(self, _release, ls)
         self._ids = {}
         try:
             return self._warm_up(ls, rng, history_steps, episode_s)
+        except ls.errors as exc:
+            self.close()
+            raise SimulatorError(f"SUMO failed in the warm-up ({exc}); call reset()") from None
         except BaseException:
             self.close()
             raise
 
     def _warm_up(
-        self, ls: Any, rng: np.random.Generator, history_steps: int, episode_s: float
+        self, ls: SumoConnection, rng: np.random.Generator, history_steps: int, episode_s: float
     ) -> list[Frame]:
         cfg: SumoEnvConfig = self.config
         edges = passenger_edges(ls)
@@ -204,9 +252,7 @@ class SumoBackend(SimBackend):
             if travel >= EGO_ROUTE_MARGIN * (episode_s + history_steps * DT):
                 break
         if not route:
-            raise InputFileError(
-                "found no route for the ego on the SUMO network; is the network connected?"
-            )
+            raise _Redraw(f"no route found for the ego in {ROUTE_TRIES} draws")
         add_vehicle(ls, EGO_ID, route, max(0.0, cfg.warmup_s - history_steps * DT - 1.0))
         frames: deque[Frame] = deque(maxlen=history_steps + 1)
         warmup = round(cfg.warmup_s / DT)
@@ -216,12 +262,14 @@ class SumoBackend(SimBackend):
             if frame is not None:
                 frames.append(frame)
             if k + 1 >= warmup and len(frames) == history_steps + 1:
+                # No new lane change; one under way finishes before the env takes over.
                 ls.vehicle.setLaneChangeMode(EGO_ID, 0)
-                ls.vehicle.setSpeedMode(EGO_ID, 0)
-                return list(frames)
-        raise SimulatorError(
-            f"the ego could not enter the SUMO network within {_MAX_DEPART_DELAY_S:g} s of the "
-            "warm-up (its first lane stayed blocked); lower traffic.sumo.insertion_rate"
+                if _settled(ls):
+                    ls.vehicle.setSpeedMode(EGO_ID, 0)
+                    return list(frames)
+        raise _Redraw(
+            f"the ego could not enter the network within {_MAX_DEPART_DELAY_S:g} s of the "
+            "warm-up (its first lane stayed blocked)"
         )
 
     def step(self, ego: np.ndarray) -> Frame:
@@ -239,10 +287,10 @@ class SumoBackend(SimBackend):
         self._ls = None
 
     # --- stepping ---------------------------------------------------------------------------
-    def _advance(self, ls: Any, ego: np.ndarray | None) -> Frame | None:
+    def _advance(self, ls: SumoConnection, ego: np.ndarray | None) -> Frame | None:
         """Move the ego to `ego` (unless None: SUMO drives it), step, read every vehicle.
         Returns None while the ego is not in the simulation."""
-        if not ls.simulation.isLoaded():
+        if not ls.alive():
             # Checked first: libsumo caches its road lookup (convertRoad) on first use, and a
             # lookup built while no network is loaded would stay empty for the next one.
             self.close()
@@ -254,20 +302,22 @@ class SumoBackend(SimBackend):
                 front = _on_network(ls, front)
                 angle = 90.0 - np.rad2deg(ego[2])
                 ls.vehicle.moveToXY(EGO_ID, "", -1, float(front[0]), float(front[1]), angle, 2)
-            ls.simulationStep()
+            ls.step()
             for vid in ls.simulation.getDepartedIDList():
                 ls.vehicle.subscribe(
                     vid,
                     [ls.VAR_POSITION, ls.VAR_ANGLE, ls.VAR_SPEED, ls.VAR_LENGTH, ls.VAR_WIDTH],
                 )
             results = ls.vehicle.getAllSubscriptionResults()
-        except (ls.TraCIException, ls.FatalTraCIError) as exc:
+        except ls.errors as exc:
             self.close()
-            raise SimulatorError(f"SUMO failed mid-episode ({exc}); call reset()") from None
+            raise SimulatorError(
+                f"SUMO failed mid-episode ({exc or type(exc).__name__}); call reset()"
+            ) from None
         return self._frame(ls, results, ego)
 
     def _frame(
-        self, ls: Any, results: dict[str, dict[int, Any]], ego: np.ndarray | None
+        self, ls: SumoConnection, results: dict[str, dict[int, Any]], ego: np.ndarray | None
     ) -> Frame | None:
         if EGO_ID not in results:
             return None
@@ -303,7 +353,18 @@ class SumoBackend(SimBackend):
         )
 
 
-def _on_network(ls: Any, xy: np.ndarray) -> np.ndarray:
+def _settled(ls: SumoConnection) -> bool:
+    """Whether the ego is not in the middle of one of SUMO's continuous lane changes.
+
+    The env must not take the ego over mid-manoeuvre: moveToXY does not cancel it, and at its
+    half-way point SUMO moves the vehicle on to the next lane on the manoeuvre's side. Where
+    moveToXY has already put the ego on the outermost lane there is none, and SUMO 1.28
+    dereferences a null lane (segfault; issue 16). Without the sublane model a vehicle's
+    lateral offset is non-zero exactly while such a manoeuvre runs."""
+    return abs(ls.vehicle.getLateralLanePosition(EGO_ID)) < 1e-9
+
+
+def _on_network(ls: SumoConnection, xy: np.ndarray) -> np.ndarray:
     """`xy` (2,), moved onto the nearest lane when it lies beyond that lane's edge.
 
     SUMO 1.28 crashes (segfault) when a vehicle moved with keepRoute=2 leaves the network
@@ -320,16 +381,6 @@ def _on_network(ls: Any, xy: np.ndarray) -> np.ndarray:
     off = xy - centre
     dist = float(np.hypot(*off))
     return xy if dist <= half else centre + off * (max(half, 0.0) / dist)
-
-
-def _libsumo() -> Any:
-    try:
-        import libsumo
-    except ImportError:
-        raise MissingDependencyError(
-            "the sumo env backend needs libsumo: pip install libsumo"
-        ) from None
-    return libsumo
 
 
 __all__ = ["EGO_ID", "SumoBackend", "SumoEnvConfig"]
