@@ -8,17 +8,23 @@ With the capacitance C = I_R + κ·Lᵀ D⁻¹ L (R × R, eigenvalues >= 1) and 
   rᵀD⁻¹r − κ ‖chol(C)⁻¹ Lᵀ D⁻¹ r‖² but has no cancellation between two large terms, so it
   stays >= 0 for tiny D and huge L.
 
-Cost per element: O(2N·R² + R³) time and O(2N·R) memory. The forward runs the whole batch as
-a few batched matmuls, one batched Cholesky and one batched Cholesky solve (backward stable,
-so y stays accurate even when C is ill-conditioned). The gradient is written out analytically
-from C⁻¹ (one batched Cholesky inverse, no Cholesky backward, no triangular solves):
-with α = Σ⁻¹ r = D⁻¹ e and S = g_logdet·Σ⁻¹ − g_quad·ααᵀ,
+Cost per element: O(2N·R² + R³) time and O(2N·R) memory. The gradient is written out
+analytically from C⁻¹ (one batched Cholesky inverse, no Cholesky backward, no triangular
+solves): with α = Σ⁻¹ r = D⁻¹ e, q = diag(L C⁻¹ Lᵀ) and S = g_logdet·Σ⁻¹ − g_quad·ααᵀ,
 
-    ∂/∂r = 2 g_quad α,                  ∂/∂D = g_logdet·diag(Σ⁻¹) − g_quad·α²,
+    ∂/∂r = 2 g_quad α,                  ∂/∂D = g_logdet·(D⁻¹ − κ D⁻² q) − g_quad·α²,
     ∂/∂L = 2κ S L = 2κ (g_logdet·D⁻¹ L C⁻¹ − g_quad·α yᵀ),
-    ∂/∂κ = tr(S L Lᵀ) = g_logdet·tr(Lᵀ D⁻¹ L C⁻¹) − g_quad·‖y‖²,
+    ∂/∂κ = tr(S L Lᵀ) = g_logdet·Σ D⁻¹ q − g_quad·‖y‖²,
 
 using Σ⁻¹L = D⁻¹ L C⁻¹ and Lᵀα = y. The backward is first-order only (double backward raises).
+
+Speed: the work is a few tiny matrix products per element, so on a CPU it is bound by memory
+traffic and by the page faults of fresh (B, 2N, R) temporaries, not by arithmetic. Forward and
+backward therefore run over chunks of elements whose (b, 2N, R) blocks stay in cache: the
+forward reads L once per chunk (one product gives Lᵀ D⁻¹ L and Lᵀ D⁻¹ r together, then one
+Cholesky, one Cholesky solve and L y) and saves only (B, R, R) and smaller tensors; the
+backward reads L once more and writes ∂/∂L in place into its output (L C⁻¹, then two in-place
+updates). The results do not depend on the chunk size beyond float rounding in the products.
 
 κ = 0 gives C = I exactly, so both terms reduce exactly to the diagonal Gaussian's. If the
 Cholesky of C fails in float32 (D at its floor and a huge, rank-deficient L), those elements
@@ -29,12 +35,21 @@ in float64), so the outputs and gradients stay finite.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch.autograd.function import once_differentiable
 
 _MAX_JITTER_TRIES = 12
+#: Floats per (b, 2N, R) block of one chunk (1 MiB in float32): small enough to stay in cache
+#: and to be recycled by the allocator instead of page-faulted afresh.
+_CHUNK_FLOATS = 1 << 18
+
+
+def _chunks(n_batch: int, dim: int, width: int) -> list[slice]:
+    """Slices of the batch such that one (b, dim, width) block has about _CHUNK_FLOATS floats."""
+    size = max(1, _CHUNK_FLOATS // max(1, dim * width))
+    return [slice(s, min(s + size, n_batch)) for s in range(0, n_batch, size)]
 
 
 def _jittered_cholesky(cap: torch.Tensor) -> torch.Tensor:
@@ -53,25 +68,49 @@ def _jittered_cholesky(cap: torch.Tensor) -> torch.Tensor:
     raise RuntimeError("capacitance Cholesky failed even with jitter; inputs are not finite")
 
 
-def _terms(
-    r: torch.Tensor,
+class _Forward(NamedTuple):
+    """Forward results of b elements: outputs, what the backward needs, and Cholesky success."""
+
+    log_det: torch.Tensor  # (b,)
+    quad: torch.Tensor  # (b, S)
+    chol: torch.Tensor  # chol(C), (b, R, R)
+    res: torch.Tensor  # e = D α, (b, S, 2N)
+    y: torch.Tensor  # C⁻¹ Lᵀ D⁻¹ r, (b, R, S)
+    ok: torch.Tensor  # (b,) bool; all true when robust
+
+
+def _products(rows: torch.Tensor, dinv: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """[Lᵀ D⁻¹ L ; rᵀ D⁻¹ L], (b, R + S, R), for rows r (b, S, 2N) and D⁻¹ (b, 1, 2N).
+
+    One product per chunk with ext = [L | rᵀ]ᵀ D⁻¹ (b, R + S, 2N), a chunk-sized temporary.
+    """
+    n_batch, dim, rank = factor.shape
+    n_res = rows.shape[1]
+    prod = factor.new_empty(n_batch, rank + n_res, rank)
+    for c in _chunks(n_batch, dim, rank + n_res):
+        ext = factor.new_empty(c.stop - c.start, rank + n_res, dim)
+        torch.mul(factor[c].mT, dinv[c], out=ext[:, :rank])
+        torch.mul(rows[c], dinv[c], out=ext[:, rank:])
+        torch.bmm(ext, factor[c], out=prod[c])
+    return prod
+
+
+def _forward(
+    rows: torch.Tensor,
     diag: torch.Tensor,
     factor: torch.Tensor,
     kappa: torch.Tensor,
     *,
     robust: bool,
-) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], torch.Tensor]:
-    """Forward pass in the inputs' dtype.
+) -> _Forward:
+    """Forward pass of b elements in the inputs' dtype, rows = residuals (b, S, 2N).
 
-    Returns log|Σ| (B,), rᵀΣ⁻¹r (S, B), the tensors the backward needs
-    [D⁻¹ (B, 2N), D⁻¹L (B, 2N, R), LᵀD⁻¹L (B, R, R), chol(C) (B, R, R), e (B, S, 2N),
-    y (B, R, S)] and a (B,) mask of the elements whose Cholesky succeeded (all true when
-    `robust`, which adds jitter where needed).
+    `robust` adds jitter where the Cholesky fails (float64); otherwise failures are flagged.
     """
-    dinv = diag.reciprocal()
-    scaled = factor * dinv.unsqueeze(-1)  # D⁻¹ L, (B, 2N, R)
-    gram = scaled.mT @ factor  # Lᵀ D⁻¹ L, (B, R, R)
-    cap = gram * kappa[:, None, None]
+    rank = factor.shape[-1]
+    dinv = diag.reciprocal().unsqueeze(1)  # (b, 1, 2N)
+    prod = _products(rows, dinv, factor)
+    cap = prod[:, :rank] * kappa[:, None, None]
     cap.diagonal(dim1=-2, dim2=-1).add_(1.0)
     if robust:
         chol = _jittered_cholesky(cap)
@@ -79,13 +118,68 @@ def _terms(
     else:
         chol, info = torch.linalg.cholesky_ex(cap)
         ok = info == 0
-    # residuals as rows (B, S, 2N): the row-vector-times-matrix products are the fast bmm form
-    rows = r.transpose(0, 1)
-    y = torch.cholesky_solve((rows @ scaled).mT, chol)  # C⁻¹ Lᵀ D⁻¹ r, (B, R, S)
-    res = rows - kappa[:, None, None] * (y.mT @ factor.mT)  # e = D α, (B, S, 2N)
-    quad = ((res.square() * dinv.unsqueeze(1)).sum(-1) + kappa[:, None] * y.square().sum(1)).mT
+    y = torch.cholesky_solve(prod[:, rank:].mT, chol)  # (b, R, S)
+    ky = y * kappa[:, None, None]
+    res = torch.baddbmm(rows, ky.mT, factor.mT, alpha=-1.0)  # e = r − κ L y, (b, S, 2N)
+    quad = (res.square() * dinv).sum(-1) + (ky * y).sum(1)
     log_det = diag.log().sum(-1) + 2.0 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    return log_det, quad, [dinv, scaled, gram, chol, res, y], ok
+    return _Forward(log_det, quad, chol, res, y, ok)
+
+
+def _forward_all(
+    rows: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, kappa: torch.Tensor
+) -> tuple[_Forward, torch.Tensor, torch.Tensor]:
+    """Forward of all B elements; those whose float32 Cholesky failed are redone in float64.
+
+    Returns the forward results, the indices of the redone elements and their float64 chol.
+    """
+    out = _forward(rows, diag, factor, kappa, robust=diag.dtype == torch.float64)
+    idx = (~out.ok).nonzero().squeeze(-1)
+    chol_hi = out.chol[:0].double()
+    if idx.numel():  # float32 Cholesky failed: redo those elements in float64
+        hi = torch.float64
+        f_hi = _forward(
+            rows[idx].to(hi), diag[idx].to(hi), factor[idx].to(hi), kappa[idx].to(hi), robust=True
+        )
+        out = _Forward(
+            *(t.index_copy(0, idx, t_hi.to(t.dtype)) for t, t_hi in zip(out, f_hi, strict=True))
+        )
+        chol_hi = f_hi.chol
+    return out, idx, chol_hi
+
+
+def _backward_l(
+    factor: torch.Tensor,
+    chol: torch.Tensor,
+    y: torch.Tensor,
+    scale_ld: torch.Tensor,
+    outer: torch.Tensor,
+    *,
+    need_l: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """q = diag(L C⁻¹ Lᵀ) (b, 2N) and, when `need_l`, ∂/∂L (b, 2N, R).
+
+    factor L (b, 2N, R), chol(C) (b, R, R), y (b, R, S), scale_ld = 2κ·g_logdet·D⁻¹ (b, 1, 2N),
+    outer = −2κ·g_quad·α (b, S, 2N); ∂/∂L = 2κ g_logdet D⁻¹ L C⁻¹ − 2κ g_quad α yᵀ. The chunk
+    temporaries use the transposed (b, R, 2N) layout, where the broadcasts run along the long
+    2N axis, and the last update writes ∂/∂L transposed into its (b, 2N, R) output.
+    """
+    n_batch, dim, rank = factor.shape
+    eye = torch.eye(rank, dtype=chol.dtype, device=chol.device)
+    w = torch.linalg.solve_triangular(chol, eye.expand_as(chol), upper=False)  # chol(C)⁻¹
+    q = factor.new_empty(n_batch, dim)
+    grad_l = torch.empty_like(factor, memory_format=torch.contiguous_format) if need_l else None
+    for c in _chunks(n_batch, dim, rank):
+        u = w[c] @ factor[c].mT  # W Lᵀ, (b, R, 2N); C⁻¹ = Wᵀ W
+        torch.sum(u.square(), -2, out=q[c])
+        if grad_l is None:
+            continue
+        t = torch.bmm(w[c].mT, u).mul_(scale_ld[c])  # 2κ g_logdet C⁻¹ Lᵀ D⁻¹
+        if outer.shape[1] == 1:  # one residual per element: a rank-1 update
+            torch.addcmul(t, y[c], outer[c], out=grad_l[c].mT)
+        else:
+            grad_l[c].copy_(t.baddbmm_(y[c], outer[c]).mT)
+    return q, grad_l
 
 
 class _LRPDTerms(torch.autograd.Function):
@@ -99,64 +193,41 @@ class _LRPDTerms(torch.autograd.Function):
         factor: torch.Tensor,
         kappa: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        robust = diag.dtype == torch.float64
-        log_det, quad, saved, ok = _terms(r, diag, factor, kappa, robust=robust)
-        idx = (~ok).nonzero().squeeze(-1)
-        chol_hi = saved[3][:0]
-        if idx.numel():  # float32 Cholesky failed: redo those elements in float64
-            hi = torch.float64
-            ld_hi, q_hi, saved_hi, _ = _terms(
-                r[:, idx].to(hi),
-                diag[idx].to(hi),
-                factor[idx].to(hi),
-                kappa[idx].to(hi),
-                robust=True,
-            )
-            dtype = log_det.dtype
-            log_det = log_det.index_copy(0, idx, ld_hi.to(dtype))
-            quad = quad.index_copy(1, idx, q_hi.to(dtype))
-            saved = [
-                t.index_copy(0, idx, t_hi.to(dtype))
-                for t, t_hi in zip(saved, saved_hi, strict=True)
-            ]
-            chol_hi = saved_hi[3]
-        ctx.save_for_backward(factor, kappa, idx, chol_hi, *saved)
-        return log_det, quad
+        out, idx, chol_hi = _forward_all(r.transpose(0, 1), diag, factor, kappa)
+        ctx.save_for_backward(diag, factor, kappa, idx, chol_hi, out.chol, out.res, out.y)
+        return out.log_det, out.quad.mT
 
     @staticmethod
     @once_differentiable
     def backward(
         ctx: Any, g_log_det: torch.Tensor, g_quad: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
-        factor, kappa, idx, chol_hi, dinv, scaled, gram, chol, res, y = ctx.saved_tensors
+        diag, factor, kappa, idx, chol_hi, chol, res, y = ctx.saved_tensors
         need_r, need_d, need_l, need_k = ctx.needs_input_grad
+        dinv = diag.reciprocal()
+        g_quad = g_quad.mT  # (B, S)
         alpha = res * dinv.unsqueeze(1)  # Σ⁻¹ r, (B, S, 2N)
-        g_alpha = alpha * g_quad.mT.unsqueeze(-1)  # g_quad·α, (B, S, 2N)
-        grad_r = grad_d = grad_l = grad_k = None
-        if need_r:
-            grad_r = 2.0 * g_alpha.transpose(0, 1)
+        g_alpha = alpha * g_quad.unsqueeze(-1)  # g_quad·α, (B, S, 2N)
+        grad_r = 2.0 * g_alpha.transpose(0, 1) if need_r else None
         if not (need_d or need_l or need_k):
-            return grad_r, grad_d, grad_l, grad_k
-        cinv = torch.cholesky_inverse(chol)  # C⁻¹, (B, R, R)
-        if idx.numel():
-            cinv.index_copy_(0, idx, torch.cholesky_inverse(chol_hi).to(cinv.dtype))
-        if need_k:  # g_logdet·tr(LᵀD⁻¹L C⁻¹) − g_quad·‖y‖²
-            trace = (gram * cinv).sum((-2, -1))
-            grad_k = g_log_det * trace - (g_quad.mT * y.square().sum(1)).sum(-1)
-        if need_d or need_l:
-            two_k = 2.0 * kappa
-            # p = 2κ·g_logdet·D⁻¹ L C⁻¹, the log-det part of ∂/∂L (the scale is folded into C⁻¹)
-            p = scaled @ (cinv * (two_k * g_log_det)[:, None, None])  # (B, 2N, R)
-            if need_d:  # g_logdet·diag(Σ⁻¹) = g_logdet·D⁻¹ − ½ D⁻¹ ⊙ rowsum(p ∘ L)
-                quad_part = (g_alpha * alpha).sum(1)
-                logdet_part = g_log_det.unsqueeze(-1) * dinv - 0.5 * dinv * (p * factor).sum(-1)
-                grad_d = logdet_part - quad_part
-            if need_l:
-                g_outer = (g_alpha * (-two_k)[:, None, None]).mT  # (B, 2N, S)
-                if g_outer.shape[-1] == 1:  # one residual per element: a rank-1 update
-                    grad_l = p.addcmul_(g_outer, y.mT)
-                else:
-                    grad_l = p.baddbmm_(g_outer, y.mT)
+            return grad_r, None, None, None
+        two_k = 2.0 * kappa
+        scale_ld = (two_k * g_log_det)[:, None, None] * dinv.unsqueeze(1)  # 2κ·g_logdet·D⁻¹
+        outer = g_alpha * (-two_k)[:, None, None]  # −2κ·g_quad·α, (B, S, 2N)
+        q, grad_l = _backward_l(factor, chol, y, scale_ld, outer, need_l=need_l)
+        if idx.numel():  # the elements whose float32 Cholesky failed: again in float64
+            hi = torch.float64
+            args = (factor[idx].to(hi), chol_hi, y[idx].to(hi), scale_ld[idx].to(hi))
+            q_hi, gl_hi = _backward_l(*args, outer[idx].to(hi), need_l=need_l)
+            q.index_copy_(0, idx, q_hi.to(q.dtype))
+            if grad_l is not None and gl_hi is not None:
+                grad_l.index_copy_(0, idx, gl_hi.to(grad_l.dtype))
+        grad_d = grad_k = None
+        if need_d:  # g_logdet·diag(Σ⁻¹) − g_quad·α², diag(Σ⁻¹) = D⁻¹ − κ D⁻² q
+            sigma_inv_diag = dinv - kappa.unsqueeze(-1) * dinv.square() * q
+            grad_d = g_log_det.unsqueeze(-1) * sigma_inv_diag - (g_alpha * alpha).sum(1)
+        if need_k:  # g_logdet·Σ D⁻¹ q − g_quad·‖y‖²
+            grad_k = g_log_det * (dinv * q).sum(-1) - (g_quad * y.square().sum(1)).sum(-1)
         return grad_r, grad_d, grad_l, grad_k
 
 
