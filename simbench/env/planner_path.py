@@ -1,0 +1,238 @@
+"""The planner's reference path from the estimated map: the centerline to follow, chained
+at junctions towards the navigation waypoint, or a shifted divider/boundary, resampled every
+`STEP_M` metres, and the ego's Frenet coordinates on it (see `simbench.env.planner`)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from simbench.roads.types import MapClass
+
+if TYPE_CHECKING:
+    from simbench.env.planner import PlannerConfig
+
+STEP_M = 1.0  # reference path resolution, metres
+
+
+def _project_lines(lines: np.ndarray) -> dict[str, np.ndarray]:
+    """The ego's projection on every line of `lines` (L, N, 2) at once: distance (L,),
+    heading of the nearest segment (L,), arclength behind (L,) and ahead (L,) of it."""
+    a, d = lines[:, :-1], np.diff(lines, axis=1)
+    seg = np.linalg.norm(d, axis=-1)
+    t = np.clip(-(a * d).sum(-1) / np.maximum(seg**2, 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(a + t[..., None] * d, axis=-1)  # (L, N-1)
+    j = dist.argmin(1)
+    rows = np.arange(len(lines))
+    cum = np.concatenate([np.zeros((len(lines), 1)), np.cumsum(seg, 1)], 1)
+    behind = cum[rows, j] + t[rows, j] * seg[rows, j]
+    return {
+        "distance": dist[rows, j],
+        "heading": np.arctan2(d[rows, j, 1], d[rows, j, 0]),
+        "behind": behind,
+        "ahead": cum[:, -1] - behind,
+    }
+
+
+def _oriented(lines: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """`lines` each reversed where it points backwards at the ego's projection (a mapper's
+    lines have no reliable direction), with their projections (see `_project_lines`)."""
+    proj = _project_lines(lines)
+    back = np.abs(proj["heading"]) > np.pi / 2
+    lines = np.where(back[:, None, None], lines[:, ::-1], lines)
+    proj["heading"] = np.where(
+        back, (proj["heading"] + 2 * np.pi) % (2 * np.pi) - np.pi, proj["heading"]
+    )
+    proj["ahead"], proj["behind"] = (
+        np.where(back, proj["behind"], proj["ahead"]),
+        np.where(back, proj["ahead"], proj["behind"]),
+    )
+    return lines, proj
+
+
+def _best_line(lines: np.ndarray, search: float, waypoint: np.ndarray | None) -> np.ndarray | None:
+    """The line of `lines` (L, N, 2) to follow, oriented and chained with its continuations:
+    the cheapest by distance + 3 m/rad · |heading error| + 0.5 · (distance from the
+    navigation waypoint to the chained path)."""
+    if len(lines) == 0:
+        return None
+    lines, proj = _oriented(lines)
+    err = np.abs(proj["heading"])
+    ok = (proj["distance"] <= search) & (err <= np.pi / 3) & (proj["ahead"] >= 1.0)
+    best, best_cost = None, np.inf
+    ends = _line_ends(lines)
+    for k in np.flatnonzero(ok):  # the few lines near the ego
+        path = _chain(lines[k], ends, waypoint)
+        cost = proj["distance"][k] + 3.0 * err[k]
+        if waypoint is not None:
+            cost += 0.5 * _polyline_distance(waypoint, path)
+        if cost < best_cost:
+            best, best_cost = path, cost
+    return best
+
+
+def _polyline_distance(p: np.ndarray, line: np.ndarray) -> float:
+    return float(_point_segment_distance(p, line[:-1], line[1:]).min())
+
+
+def _line_ends(lines: np.ndarray) -> dict[str, np.ndarray]:
+    """Both orientations of every line (2L, N, 2) with their start points and headings."""
+    both = np.concatenate([lines, lines[:, ::-1]])
+    d = both[:, 1] - both[:, 0]
+    return {
+        "lines": both,
+        "start": both[:, 0],
+        "end": both[:, -1],
+        "heading": np.arctan2(d[:, 1], d[:, 0]),
+    }
+
+
+def _chain(
+    path: np.ndarray, ends: dict[str, np.ndarray], waypoint: np.ndarray | None
+) -> np.ndarray:
+    """Append lines that continue from the end of `path` (a start within 2.5 m of it,
+    turning by less than 45°, reaching on); among several, the nearest to the navigation
+    waypoint. At most four links, each one vectorised over the lines."""
+    for _ in range(4):
+        end = path[-1]
+        end_dir = path[-1] - path[-2]
+        end_heading = np.arctan2(end_dir[1], end_dir[0])
+        gap = np.linalg.norm(ends["start"] - end, axis=1)
+        turn = np.abs((ends["heading"] - end_heading + np.pi) % (2 * np.pi) - np.pi)
+        ok = (gap <= 2.5) & (turn <= np.pi / 4) & (np.linalg.norm(ends["end"] - end, axis=1) >= 2.0)
+        if not ok.any():
+            break
+        if waypoint is None:
+            cost = gap
+        else:
+            cand = ends["lines"]
+            cost = _point_segment_distance(waypoint, cand[:, :-1], cand[:, 1:]).min(1)
+        k = int(np.argmin(np.where(ok, cost, np.inf)))
+        path = np.concatenate([path, ends["lines"][k, 1:]])
+    return path
+
+
+def _offset_line(line: np.ndarray, shift: float) -> np.ndarray:
+    """`line` (P, 2) moved by `shift` metres along its left normal (per vertex)."""
+    d = np.gradient(line, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return line + shift * np.stack([-d[:, 1], d[:, 0]], 1)
+
+
+def _resample(line: np.ndarray, length: float) -> np.ndarray:
+    """`line` from its first point, every `STEP_M` metres, extended straight to `length`."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    line = line[keep]
+    if len(line) < 2:
+        return np.stack([np.arange(0.0, length, STEP_M), np.zeros(int(np.ceil(length)))], 1)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    total = max(length, s[-1])
+    grid = np.arange(0.0, total + STEP_M, STEP_M)
+    inside = grid <= s[-1]
+    out = np.empty((len(grid), 2))
+    out[inside, 0] = np.interp(grid[inside], s, line[:, 0])
+    out[inside, 1] = np.interp(grid[inside], s, line[:, 1])
+    tail = line[-1] - line[-2]
+    tail /= max(np.linalg.norm(tail), 1e-9)
+    out[~inside] = line[-1] + (grid[~inside] - s[-1])[:, None] * tail
+    return out
+
+
+def reference_path(
+    points: np.ndarray,
+    classes: np.ndarray,
+    cfg: PlannerConfig,
+    length: float,
+    waypoint: np.ndarray | None = None,
+) -> tuple[np.ndarray, str]:
+    """The reference path (P, 2) every metre in the ego frame, starting behind the ego, and
+    what it was made from ("centerline", "divider", "boundary" or "none"). `waypoint` (2,),
+    the navigation waypoint, picks the branch at junctions."""
+    centerlines = points[classes == MapClass.CENTERLINE]
+    line = _best_line(centerlines, cfg.centerline_search_m, waypoint)
+    source = "centerline"
+    if line is None:
+        line, source = _lane_from_lines(points, classes, cfg)
+    if line is None:
+        xs = np.arange(-5.0, length + STEP_M, STEP_M)
+        return np.stack([xs, np.zeros_like(xs)], 1), "none"
+    # Start a few metres behind the ego's projection, so the projection is interior.
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    d = np.linalg.norm(line, axis=1)
+    s_ego = s[int(np.argmin(d))]
+    start = max(0.0, s_ego - 5.0)
+    x = np.interp(start, s, line[:, 0]), np.interp(start, s, line[:, 1])
+    line = np.concatenate([np.array([x]), line[s > start]])
+    return _resample(line, length + 5.0), source
+
+
+def _lane_from_lines(
+    points: np.ndarray, classes: np.ndarray, cfg: PlannerConfig
+) -> tuple[np.ndarray | None, str]:
+    """A lane centre from the nearest aligned divider or boundary (right-hand traffic)."""
+    keep = (classes == MapClass.DIVIDER) | (classes == MapClass.BOUNDARY)
+    if not keep.any():
+        return None, "none"
+    lines, proj = _oriented(points[keep])
+    ok = (
+        (proj["distance"] <= 3.0 * cfg.lane_half_width)
+        & (np.abs(proj["heading"]) <= np.pi / 3)
+        & (proj["ahead"] >= 1.0)
+    )
+    if not ok.any():
+        return None, "none"
+    k = int(np.argmin(np.where(ok, proj["distance"], np.inf)))
+    line = lines[k]
+    j = int(np.argmin(np.linalg.norm(line, axis=1)))
+    side = 1.0 if line[j, 1] > 0 else -1.0  # which side of the ego the line is on
+    name = "divider" if classes[keep][k] == MapClass.DIVIDER else "boundary"
+    return _offset_line(line, -side * cfg.lane_half_width), name
+
+
+def _project(ref: np.ndarray, s_ref: np.ndarray) -> tuple[float, float, float]:
+    """Arclength s0, signed lateral offset d0 (left > 0) and heading of the reference at the
+    ego's projection (the ego is the origin, heading 0)."""
+    a, d = ref[:-1], np.diff(ref, axis=0)
+    dd = np.maximum((d * d).sum(1), 1e-12)
+    t = np.clip(-(a * d).sum(1) / dd, 0.0, 1.0)
+    proj = a + t[:, None] * d
+    j = int(np.argmin(np.linalg.norm(proj, axis=1)))
+    heading = float(np.arctan2(d[j, 1], d[j, 0]))
+    rel = -proj[j]  # origin relative to its projection
+    normal = np.array([-np.sin(heading), np.cos(heading)])
+    return float(s_ref[j] + t[j] * STEP_M), float(rel @ normal), heading
+
+
+def _curve_speed(
+    ref: np.ndarray, s_ref: np.ndarray, s0: float, speed: float, cfg: PlannerConfig
+) -> float:
+    """√(a_lat,max / κ_max) over the reference from the ego to 3 s (at least 20 m) ahead."""
+    heading = np.unwrap(np.arctan2(np.diff(ref[:, 1]), np.diff(ref[:, 0])))
+    # Curvature over 5 m baselines (smooths the mapper's point noise).
+    kappa = np.abs(heading[5:] - heading[:-5]) / (5.0 * STEP_M)
+    s_mid = s_ref[:-1][:-5] + 2.5 * STEP_M
+    ahead = (s_mid >= s0) & (s_mid <= s0 + max(20.0, 3.0 * speed))
+    if not ahead.any():
+        return np.inf
+    k = float(kappa[ahead].max())
+    return float(np.sqrt(cfg.max_lat_accel / k)) if k > 1e-6 else np.inf
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points p to segments [a, b] (broadcast over leading dims, last dim 2)."""
+    d = b - a
+    dd = np.maximum((d * d).sum(-1), 1e-12)
+    t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
+    return np.linalg.norm(p - a - t[..., None] * d, axis=-1)
+
+
+def point_segment_distance_sq(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distance from points p to segments [a, b], m² (broadcast; last dim 2): the
+    planner's hot loop compares it with a squared threshold, so no square root is taken."""
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    px, py = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
+    t = np.clip((px * dx + py * dy) / np.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    ex, ey = px - t * dx, py - t * dy
+    return ex * ex + ey * ey
