@@ -359,10 +359,13 @@ class HiVTPredictor(nn.Module):
         h = self.temporal_norm(x[:, 0]).reshape(b, a, -1)
 
         # Agent-map attention over elements with a point within the local radius.
-        tokens = self.map_encoder(inp, origin, inp.heading)  # (B, A, E, D)
         off = inp.map_mean[:, None] - origin[:, :, None, None]  # (B, A, E, N, 2)
         near = (off * off).sum(-1).amin(-1) < cfg.local_radius**2
         map_ok = near & inp.map_mask[:, None]
+        if cfg.map_encoder == "pooled":
+            tokens = self.map_encoder(inp, origin, inp.heading)  # (B, A, E, D)
+        else:  # only the pairs attended to are embedded
+            tokens = self.map_encoder(inp, origin, inp.heading, map_ok & inp.agent_mask[..., None])
         tokens = torch.cat([self.null_map.expand(b, a, 1, -1), tokens], 2)
         map_ok = torch.cat([map_ok.new_ones(b, a, 1), map_ok], -1)
         h = self.al(h, tokens, map_ok)

@@ -63,42 +63,53 @@ class SegmentMapEncoder(nn.Module):
         )
 
     def forward(
-        self, inp: PredictorInput, origin: torch.Tensor, heading: torch.Tensor
+        self,
+        inp: PredictorInput,
+        origin: torch.Tensor,
+        heading: torch.Tensor,
+        pairs: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """origin (B, A, 2) metres, heading (B, A) radians -> (B, A, E, D)."""
+        """origin (B, A, 2) metres, heading (B, A) radians -> (B, A, E, D).
+
+        pairs: (B, A, E) bool, the (agent, element) pairs whose tokens are used (default all
+        real ones); only those go through the point MLP — padding and far elements are most
+        of a batch — and the others get the embedding of an empty element.
+        """
         cfg = self.cfg
         mean = inp.map_mean  # (B, E, N, 2)
         b, e, n = mean.shape[:3]
         a = origin.shape[1]
-        seg = mean[:, :, 1:] - mean[:, :, :-1] if n > 1 else torch.zeros_like(mean)
-        seg = torch.cat([seg, seg[:, :, -1:]], 2) if n > 1 else seg  # (B, E, N, 2)
-        c = torch.cos(heading)[:, :, None, None]
-        s = torch.sin(heading)[:, :, None, None]  # (B, A, 1, 1)
+        if pairs is None:
+            pairs = inp.agent_mask[:, :, None] & inp.map_mask[:, None, :]
+        bi, ai, ei = pairs.nonzero(as_tuple=True)
+        pts = mean[bi, ei]  # (P, N, 2)
+        seg = pts[:, 1:] - pts[:, :-1] if n > 1 else torch.zeros_like(pts)
+        seg = torch.cat([seg, seg[:, -1:]], 1) if n > 1 else seg
+        c = torch.cos(heading[bi, ai])[:, None]
+        s = torch.sin(heading[bi, ai])[:, None]  # (P, 1)
 
         def local(v: torch.Tensor) -> torch.Tensor:
-            """(B, E, N, 2) scene-frame vectors -> (B, A, E, N, 2) in every agent's frame."""
-            vx, vy = v[:, None, ..., 0], v[:, None, ..., 1]
-            return torch.stack([c * vx + s * vy, -s * vx + c * vy], -1)
+            """(P, N, 2) scene-frame vectors in each pair's agent frame."""
+            return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
 
-        ch, sh = torch.cos(heading), torch.sin(heading)
-        ox, oy = origin[..., 0], origin[..., 1]
-        own = torch.stack([ch * ox + sh * oy, -sh * ox + ch * oy], -1)  # origin, own frame
-        rel = local(mean) - own[:, :, None, None, :]  # (B, A, E, N, 2)
+        rel = local(pts - origin[bi, ai][:, None])  # (P, N, 2)
         index = torch.linspace(0.0, 1.0, n, dtype=mean.dtype, device=mean.device)
+        m = len(bi)
         parts = [
             rel,
             local(seg),
-            index[None, None, None, :, None].expand(b, a, e, n, 1),
+            index[None, :, None].expand(m, n, 1),
             rel.norm(dim=-1, keepdim=True) / cfg.local_radius,
         ]
         if cfg.map_uncertainty == "invariant":
             inv = inp.map_invariant
-            if inv is None:
-                inv = mean.new_zeros(b, e, n, INVARIANT_DIM)
-            parts.append(inv[:, None].expand(b, a, e, n, INVARIANT_DIM))
+            parts.append(mean.new_zeros(m, n, INVARIANT_DIM) if inv is None else inv[bi, ei])
         if cfg.confidence == "concat":
-            parts.append(inp.map_score[:, None, :, None, None].expand(b, a, e, n, 1))
-        emb = self.point(torch.cat(parts, -1)).amax(3)  # (B, A, E, De)
+            parts.append(inp.map_score[bi, ei][:, None, None].expand(m, n, 1))
+        de = cfg.map_embed_dim
+        emb = mean.new_zeros(b, a, e, de)
+        if m:
+            emb = emb.index_put((bi, ai, ei), self.point(torch.cat(parts, -1)).amax(1))
         score = inp.map_score[:, None, :, None]
         if cfg.confidence == "film":
             emb = F.relu(self.gamma(score)) * emb + self.beta(score)
