@@ -18,7 +18,11 @@ Rates are simulated seconds per wall-clock second; the ``cpu_`` keys give the sa
 of this process's CPU time, which is what a shared machine does not distort (on an idle core
 the two agree). Prints JSON: {"pipeline_sim_s_per_s": float, "sim_only_sim_s_per_s": float,
 "highway_v0_sim_s_per_s": float, "vehicles": int, "pipeline_predictor_sim_s_per_s": float,
-"cpu_...": float, "sim_only_over_highway_v0": float, "load_average": float}.
+"cpu_...": float, "sim_only_over_highway_v0": float, "load_average": float,
+"stage_cpu_ms_per_step": {stage: CPU ms per 0.1 s step}, the same "..._predictor"}: the
+stages are simulation (SUMO + reading the vehicles back), map_patch (GT patch), corruptor,
+map_estimate, forecaster, safety_metrics and planner, wrapped on the env instance; "other"
+is the rest of the step (observation assembly, lane matching, the bicycle model).
 
     python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN]
 """
@@ -66,11 +70,53 @@ class Clock:
         self.cpu = time.process_time() - self._cpu
 
 
-def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, float]:
-    """(sim s per wall s, per CPU s, mean vehicles) of env + planner over `seconds`."""
+STAGES = {  # stage -> (attribute of the env holding it, method)
+    "simulation": ("_backend", "step"),
+    "map_patch": ("_extractor", "extract"),
+    "corruptor": ("_corruptor", "corrupt"),
+    "map_estimate": ("_estimator", "estimate"),
+    "forecaster": ("_forecaster", "forecast"),
+    "safety_metrics": ("_scorer", "update"),
+}
+
+
+class StageTimer:
+    """CPU seconds per pipeline stage: wraps the stages' methods on one env instance."""
+
+    def __init__(self) -> None:
+        self.cpu: dict[str, float] = {}
+
+    def wrap(self, name: str, owner: object, method: str) -> None:
+        inner = getattr(owner, method)
+        self.cpu.setdefault(name, 0.0)
+
+        def timed(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.cpu[name] += time.process_time() - t0
+
+        setattr(owner, method, timed)
+
+    def attach(self, env: object) -> None:
+        """Wrap every stage in `STAGES` that `env` has (after `reset`: the backend and
+        estimator exist from then on)."""
+        for name, (attr, method) in STAGES.items():
+            owner = getattr(env, attr, None)
+            if owner is not None and hasattr(owner, method):
+                self.wrap(name, owner, method)
+
+
+def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, float, dict]:
+    """(sim s per wall s, per CPU s, mean vehicles, CPU ms per step of each stage) of env +
+    planner over `seconds`."""
     env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds, **extra})
     obs, _ = env.reset(seed=seed)
     planner = LanePlanner.for_env(env, rng=np.random.default_rng(seed))
+    timer = StageTimer()
+    timer.attach(env.unwrapped)
+    timer.wrap("planner", planner, "act")
     vehicles, steps, done = [], 0, False
     with Clock() as clock:
         while not done:
@@ -79,7 +125,10 @@ def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, floa
             steps += 1
             done = term or trunc
     env.close()
-    return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles))
+    stages = {k: 1e3 * v / steps for k, v in timer.cpu.items()}
+    stages["other"] = 1e3 * clock.cpu / steps - sum(stages.values())
+    stages = {k: round(v, 2) for k, v in stages.items()}
+    return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles)), stages
 
 
 def sim_only(seconds: float, seed: int) -> tuple[float, float, float]:
@@ -150,14 +199,14 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    pipe, pipe_cpu, veh_pipe = pipeline(args.seconds, args.seed, {})
+    pipe, pipe_cpu, veh_pipe, stages = pipeline(args.seconds, args.seed, {})
     sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
     vehicles = round((veh_pipe + veh_sim) / 2)
     hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
     with tempfile.TemporaryDirectory() as tmp:
         run = args.predictor or str(untrained_predictor(Path(tmp)))
         extra = {"forecaster": "predictor", "predictor_run": run}
-        pred, pred_cpu, _ = pipeline(args.seconds, args.seed, extra)
+        pred, pred_cpu, _, pred_stages = pipeline(args.seconds, args.seed, extra)
     out = {
         "pipeline_sim_s_per_s": round(pipe, 3),
         "sim_only_sim_s_per_s": round(sim, 2),
@@ -171,6 +220,8 @@ def main() -> None:
         "sim_only_over_highway_v0": round(sim / hw, 1),
         "cpu_sim_only_over_highway_v0": round(sim_cpu / hw_cpu, 1),
         "load_average": round(os.getloadavg()[0], 2),
+        "stage_cpu_ms_per_step": stages,
+        "stage_cpu_ms_per_step_predictor": pred_stages,
     }
     print(json.dumps(out))
 
