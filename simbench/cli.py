@@ -2,7 +2,8 @@
 
 Each area contributes its subcommands through an `add_commands(subparsers)` function in its
 own `commands` module, so the CLI grows without one file owning every option. User mistakes
-(`SimbenchError`) print one line and exit with status 2.
+(`SimbenchError`) and the machine's refusals (`OSError`: a full disk, a permission, a file
+where a directory should be; `MemoryError`) print one line and exit with status 2.
 """
 
 from __future__ import annotations
@@ -57,6 +58,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except SimbenchError as exc:
         print(f"simbench: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the machine's refusal: disk full, permissions, a file in the way
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"simbench: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("simbench: error: out of memory; use smaller sizes", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("simbench: interrupted", file=sys.stderr)

@@ -1,9 +1,15 @@
-"""Argument helpers shared by subcommands: `--param KEY=VALUE`, poses, output paths."""
+"""Argument helpers shared by subcommands: `--param KEY=VALUE`, poses, output paths, checked
+numbers (argparse `type=` callables that give one-line errors) and torch devices."""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import tempfile
 import tomllib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,21 +45,114 @@ def parse_pose(text: str) -> tuple[float, float, float]:
         x, y, yaw = (float(v) for v in text.split(","))
     except ValueError:
         raise ConfigError(f"pose must be X,Y,YAW (metres, radians), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, yaw)):
+        raise ConfigError(f"pose must be finite numbers X,Y,YAW, got {text!r}")
     return x, y, yaw
 
 
-def output_path(path: str | Path) -> Path:
-    """An output file path whose directory exists and is writable."""
+def output_path(path: str | Path, suffix: str | None = None) -> Path:
+    """An output file path whose directory exists and is writable, that is not a directory,
+    and that ends in `suffix` (e.g. ".png") when given: matplotlib would otherwise write
+    `DIR.png` for `--out DIR`."""
     path = Path(path)
+    if path.is_dir():
+        raise InputFileError(f"output is a directory, give a file name: {path}")
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise InputFileError(f"output must be a {suffix} file, got {path}")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise InputFileError(f"output directory does not exist: {parent}")
-    import os
-
     if not os.access(parent, os.W_OK):
         raise InputFileError(f"output directory is not writable: {parent}")
     return path
 
 
+def output_dir(path: str | Path) -> Path:
+    """An output directory: absent (created later, with its parents) or a directory; not a
+    file, and not below a file."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                what = "is a file" if p == path else f"is below the file {p}"
+                raise InputFileError(f"output directory {path} {what}")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise InputFileError(f"output directory is not writable: {p}")
+            break
+    return path
+
+
+@contextmanager
+def atomic_output(path: Path) -> Iterator[Path]:
+    """A temporary path next to `path` (same suffix) to write to; renamed onto `path` when the
+    block succeeds, removed when it fails, so that a plot is never half written."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """argparse type: an integer in [low, high]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            span = f">= {low}" if high is None else f"in [{low}, {high}]"
+            raise argparse.ArgumentTypeError(f"must be an integer {span}, got {value}")
+        return value
+
+    return parse
+
+
+def float_in(low: float, high: float) -> Callable[[str], float]:
+    """argparse type: a finite float in [low, high]."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not low <= value <= high:  # NaN fails too
+            raise argparse.ArgumentTypeError(f"must be a number in [{low:g}, {high:g}], got {text}")
+        return value
+
+    return parse
+
+
+# Seeds feed numpy's SeedSequence, which takes non-negative integers only.
+seed_type = int_at_least(0)
+
+
+def torch_device(text: str) -> str:
+    """argparse type: a torch device this machine has (cpu, cuda, cuda:N); meta, mps and the
+    like are refused here rather than failing deep inside a model."""
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"not a torch device: {text!r}") from None
+    if device.type == "cpu":
+        return text
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise argparse.ArgumentTypeError(f"{text}: this machine has no CUDA device")
+        if device.index is not None and device.index >= count:
+            raise argparse.ArgumentTypeError(f"{text}: this machine has {count} CUDA device(s)")
+        return text
+    raise argparse.ArgumentTypeError(f"device {text!r} is not supported; use cpu or cuda[:N]")
+
+
 def add_seed(parser: argparse.ArgumentParser, default: int = 0) -> None:
-    parser.add_argument("--seed", type=int, default=default, help="root seed (default %(default)s)")
+    parser.add_argument(
+        "--seed", type=seed_type, default=default, help="root seed, >= 0 (default %(default)s)"
+    )

@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from simbench.cli_args import output_path
+from simbench.cli_args import atomic_output, output_path, seed_type
 from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
 from simbench.scenario import DEFAULT_SCENARIO, load_scenario
@@ -101,7 +101,7 @@ def _plot(args: argparse.Namespace) -> int:
     from simbench.data.plot import plot_keyframe
     from simbench.data.reader import open_dataset
 
-    out = output_path(args.out)
+    out = output_path(args.out, ".png")
     ds = open_dataset(args.dir)
     if not 0 <= args.frame < len(ds):
         raise ConfigError(
@@ -109,7 +109,8 @@ def _plot(args: argparse.Namespace) -> int:
             f"(0 to {len(ds) - 1})"
         )
     kf = ds[args.frame]
-    plot_keyframe(kf, ds.bev, out)
+    with atomic_output(out) as tmp:
+        plot_keyframe(kf, ds.bev, tmp)
     print(f"wrote {out} (frame {kf.frame_id})")
     return 0
 
@@ -144,7 +145,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--workers", type=int, default=1, help="shards made at once (default %(default)s)"
     )
     add_executor_args(p)
-    p.add_argument("--seed", type=int, help="root seed (default: the scenario's)")
+    p.add_argument("--seed", type=seed_type, help="root seed (default: the scenario's)")
     p.add_argument(
         "--plugin",
         action="append",

@@ -3,7 +3,8 @@
 Line 1 is the dataset fingerprint (see `manifest.fingerprint`); every further line records one
 finished shard (a `ShardRecord`). Lines are appended and fsynced after the shard file was
 renamed into place, so a record never names a shard that is not complete on disk. A torn last
-line (the process died mid-write) is dropped on open.
+line (the process died mid-write) is dropped on open, and so is a damaged record line anywhere
+else: its shard is simply made again (the same bytes, as generation is deterministic).
 """
 
 from __future__ import annotations
@@ -55,11 +56,16 @@ class Journal:
                 "use another --out directory or delete it"
             )
         records: dict[int, ShardRecord] = {}
+        kept = [lines[0]]
         for line in lines[1:]:
-            rec = ShardRecord.from_json(json.loads(line))
+            try:
+                rec = ShardRecord.from_json(json.loads(line))
+            except (ValueError, TypeError, AttributeError, DataError):
+                continue  # damaged: that shard is made again
             records[rec.index] = rec
-        if len(complete) != len(raw):
-            atomic_write_bytes(path, complete)
+            kept.append(line)
+        if len(complete) != len(raw) or len(kept) != len(lines):
+            atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
         return cls(path, records)
 
     def record(self, rec: ShardRecord) -> None:

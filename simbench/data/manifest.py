@@ -159,7 +159,48 @@ def load_manifest(root: str | Path) -> dict[str, Any]:
     for key in ("config", "root_seed", "shards", "totals"):
         if key not in manifest:
             raise DataError(f"manifest {path} lacks {key!r}")
+    check_manifest(manifest, path)
     return manifest
+
+
+def check_manifest(manifest: dict[str, Any], path: Path) -> None:
+    """The manifest's content: types, non-negative counts, shards that tile the scenes, and
+    totals equal to the sum over the shards. A hand-edited or damaged manifest that is still
+    valid JSON raises `DataError` here instead of misreading the data later."""
+    config, seed, shards, totals = (
+        manifest[k] for k in ("config", "root_seed", "shards", "totals")
+    )
+    patch = config.get("patch") if isinstance(config, dict) else None
+    if not isinstance(patch, dict) or not isinstance(patch.get("bev"), dict):
+        raise DataError(f"manifest {path}: 'config' lacks the patch table (patch.bev)")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DataError(f"manifest {path}: root_seed must be an integer >= 0, got {seed!r}")
+    if not isinstance(shards, list) or not isinstance(totals, dict):
+        raise DataError(f"manifest {path}: 'shards' must be a list and 'totals' an object")
+    records = []
+    for d in shards:
+        if not isinstance(d, dict):
+            raise DataError(f"manifest {path}: shard record {d!r} is not an object")
+        records.append(ShardRecord.from_json(d))
+    scene = 0
+    for i, rec in enumerate(sorted(records, key=lambda r: r.index)):
+        bad = [k for k, v in rec.counts.items() if v < 0]
+        if bad or rec.bytes < 0:
+            raise DataError(f"manifest {path}: shard {rec.file} has a negative count")
+        if rec.index != i or rec.scenes != (scene, scene + rec.counts["scenes"]):
+            raise DataError(
+                f"manifest {path}: shard {rec.file} (index {rec.index}, scenes {list(rec.scenes)}) "
+                "does not continue the shards before it"
+            )
+        if Path(rec.file).name != rec.file:
+            raise DataError(f"manifest {path}: shard file {rec.file!r} is not a plain file name")
+        scene = rec.scenes[1]
+    expected = {k: sum(r.counts[k] for r in records) for k in COUNT_KEYS}
+    expected["shards"] = len(records)
+    for key, value in expected.items():
+        got = totals.get(key)
+        if got != value or isinstance(got, bool):
+            raise DataError(f"manifest {path}: totals.{key} is {got!r} but the shards hold {value}")
 
 
 def shard_records(manifest: dict[str, Any]) -> list[ShardRecord]:

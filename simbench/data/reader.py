@@ -88,6 +88,12 @@ class Dataset(Sequence[Keyframe]):
             if not path.is_file():
                 raise DataError(f"shard {path} listed in the manifest is missing")
             reader = ShardReader(path)
+            if len(reader) != self.shards[shard].counts["keyframes"]:
+                raise DataError(
+                    f"shard {path} holds {len(reader)} keyframes, the manifest says "
+                    f"{self.shards[shard].counts['keyframes']}; the manifest does not belong "
+                    "to this data"
+                )
             self._readers[shard] = reader
             if len(self._readers) > MAX_OPEN_SHARDS:
                 _, oldest = self._readers.popitem(last=False)

@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from simbench.cli_args import output_path, params_from_args
+from simbench.cli_args import output_path, params_from_args, seed_type
 from simbench.config import check_range
 from simbench.env.rollout import (
     DEFAULT_VARIANTS,
@@ -21,6 +21,7 @@ from simbench.env.rollout import (
 from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
 from simbench.io import atomic_write_json
+from simbench.scenario import load_scenario
 
 ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
 
@@ -29,7 +30,8 @@ def _rollout(args: argparse.Namespace) -> int:
     check_range("--episodes", args.episodes, 1, 10_000_000)
     check_range("--workers", args.workers, 1, 1024)
     check_range("--episode-s", args.episode_s, 0.1, 3600.0)
-    out = output_path(args.out) if args.out else None
+    out = output_path(args.out) if args.out else None  # before the episodes run
+    load_scenario(args.scenario)  # a bad scenario fails here, not in every worker
     sources = args.map_source or list(DEFAULT_VARIANTS)
     if len(set(sources)) != len(sources):
         raise ConfigError(f"--map-source values repeat: {sources}")
@@ -100,7 +102,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--workers", type=int, default=1, help="episodes run at once (default %(default)s)"
     )
     add_executor_args(p)
-    p.add_argument("--seed", type=int, default=0, help="root seed (default %(default)s)")
+    p.add_argument("--seed", type=seed_type, default=0, help="root seed (default %(default)s)")
     p.add_argument("--episode-s", type=float, default=20.0, help="episode length, seconds")
     p.add_argument("--backend", choices=sorted(ENV_IDS), default="sumo")
     p.add_argument(

@@ -105,6 +105,11 @@ class ClosedLoopEnv(gym.Env):
         self.noise = from_dict(NoiseConfig, noise, "noise")
         self.bev = scenario.patch.bev
         self.num_points = scenario.patch.num_points
+        if cfg.map_rank > 2 * self.num_points:  # a 2N-dim covariance has rank <= 2N
+            raise ConfigError(
+                f"map_rank = {cfg.map_rank} exceeds 2N = {2 * self.num_points}, the dimension "
+                "of an element's covariance (N points per polyline in the scenario)"
+            )
         self._estimator = self._make_estimator()
         self._forecaster = self._make_forecaster()
         self.observation_space = observation_space(cfg, self.num_points)

@@ -9,7 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from simbench.cli_args import add_seed, output_path, params_from_args, parse_pose
+from simbench.cli_args import (
+    add_seed,
+    atomic_output,
+    output_dir,
+    output_path,
+    params_from_args,
+    parse_pose,
+)
 from simbench.roads.patch import BevRange
 from simbench.roads.source import RoadBuild, make_road_source
 from simbench.scenario import load_scenario
@@ -49,7 +56,7 @@ def build_from_args(args: argparse.Namespace, workdir: Path) -> RoadBuild:
 
 def _with_workdir(args: argparse.Namespace, fn):
     if args.workdir:
-        wd = Path(args.workdir)
+        wd = output_dir(args.workdir)
         wd.mkdir(parents=True, exist_ok=True)
         return fn(wd)
     with tempfile.TemporaryDirectory(prefix="simbench-roads-") as tmp:
@@ -59,12 +66,13 @@ def _with_workdir(args: argparse.Namespace, fn):
 def _show(args: argparse.Namespace) -> int:
     from simbench.roads.plot import plot_road_map
 
-    out = output_path(args.out)
+    out = output_path(args.out, ".png")
+    pose = np.array(parse_pose(args.ego)) if args.ego else None
 
     def run(wd: Path) -> int:
         build = build_from_args(args, wd)
-        pose = np.array(parse_pose(args.ego)) if args.ego else None
-        plot_road_map(build.road_map, out, ego_pose=pose, bev=BevRange())
+        with atomic_output(out) as tmp:
+            plot_road_map(build.road_map, tmp, ego_pose=pose, bev=BevRange())
         print(f"wrote {out}")
         return 0
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simbench.cli_args import output_path, params_from_args
+from simbench.cli_args import output_dir, output_path, params_from_args
 from simbench.roads.commands import _add_source_args, build_from_args
 from simbench.scenario import load_scenario
 from simbench.traffic.backend import make_traffic_backend
@@ -53,7 +53,7 @@ def _simulate(args: argparse.Namespace) -> int:
         return 0
 
     if args.workdir:
-        wd = Path(args.workdir)
+        wd = output_dir(args.workdir)
         wd.mkdir(parents=True, exist_ok=True)
         return run(wd)
     with tempfile.TemporaryDirectory(prefix="simbench-scene-") as tmp:
