@@ -44,6 +44,10 @@ _MAX_JITTER_TRIES = 12
 #: Floats per (b, 2N, R) block of one chunk (1 MiB in float32): small enough to stay in cache
 #: and to be recycled by the allocator instead of page-faulted afresh.
 _CHUNK_FLOATS = 1 << 18
+#: Below this rank the (b, 2N, R) temporaries are handled transposed, as (b, R, 2N): with rows
+#: of only R floats, broadcasts along R are slow on a CPU while products of (R, R) by (R, 2N)
+#: are fast; from it on the direct layout and one Cholesky inverse are faster (measured).
+_TRANSPOSED_BELOW_RANK = 16
 
 
 def _chunks(n_batch: int, dim: int, width: int) -> list[slice]:
@@ -79,19 +83,30 @@ class _Forward(NamedTuple):
     ok: torch.Tensor  # (b,) bool; all true when robust
 
 
+def _transposed(rank: int) -> bool:
+    """Whether the big temporaries use the (b, R, 2N) layout (short rows R) or (b, 2N, R)."""
+    return rank < _TRANSPOSED_BELOW_RANK
+
+
 def _products(rows: torch.Tensor, dinv: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
     """[Lᵀ D⁻¹ L ; rᵀ D⁻¹ L], (b, R + S, R), for rows r (b, S, 2N) and D⁻¹ (b, 1, 2N).
 
-    One product per chunk with ext = [L | rᵀ]ᵀ D⁻¹ (b, R + S, 2N), a chunk-sized temporary.
+    One product per chunk with ext = D⁻¹ [L | rᵀ] (a chunk-sized temporary).
     """
     n_batch, dim, rank = factor.shape
     n_res = rows.shape[1]
     prod = factor.new_empty(n_batch, rank + n_res, rank)
     for c in _chunks(n_batch, dim, rank + n_res):
-        ext = factor.new_empty(c.stop - c.start, rank + n_res, dim)
-        torch.mul(factor[c].mT, dinv[c], out=ext[:, :rank])
-        torch.mul(rows[c], dinv[c], out=ext[:, rank:])
-        torch.bmm(ext, factor[c], out=prod[c])
+        if _transposed(rank):  # ext as (b, R + S, 2N)
+            ext = factor.new_empty(c.stop - c.start, rank + n_res, dim)
+            torch.mul(factor[c].mT, dinv[c], out=ext[:, :rank])
+            torch.mul(rows[c], dinv[c], out=ext[:, rank:])
+            torch.bmm(ext, factor[c], out=prod[c])
+        else:  # ext as (b, 2N, R + S)
+            ext = factor.new_empty(c.stop - c.start, dim, rank + n_res)
+            torch.mul(factor[c], dinv[c].mT, out=ext[..., :rank])
+            torch.mul(rows[c].mT, dinv[c].mT, out=ext[..., rank:])
+            torch.bmm(ext.mT, factor[c], out=prod[c])
     return prod
 
 
@@ -128,24 +143,39 @@ def _forward(
 
 def _forward_all(
     rows: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, kappa: torch.Tensor
-) -> tuple[_Forward, torch.Tensor, torch.Tensor]:
+) -> tuple[_Forward, torch.Tensor, _Forward]:
     """Forward of all B elements; those whose float32 Cholesky failed are redone in float64.
 
-    Returns the forward results, the indices of the redone elements and their float64 chol.
+    Returns the forward results (in the inputs' dtype), the indices of the redone elements and
+    their float64 results (empty when none), which the backward reuses.
     """
     out = _forward(rows, diag, factor, kappa, robust=diag.dtype == torch.float64)
     idx = (~out.ok).nonzero().squeeze(-1)
-    chol_hi = out.chol[:0].double()
-    if idx.numel():  # float32 Cholesky failed: redo those elements in float64
-        hi = torch.float64
-        f_hi = _forward(
-            rows[idx].to(hi), diag[idx].to(hi), factor[idx].to(hi), kappa[idx].to(hi), robust=True
-        )
-        out = _Forward(
-            *(t.index_copy(0, idx, t_hi.to(t.dtype)) for t, t_hi in zip(out, f_hi, strict=True))
-        )
-        chol_hi = f_hi.chol
-    return out, idx, chol_hi
+    hi = torch.float64
+    sub = (rows[idx].to(hi), diag[idx].to(hi), factor[idx].to(hi), kappa[idx].to(hi))
+    if not idx.numel():
+        return out, idx, _Forward(*(t[:0].to(hi) if t.is_floating_point() else t[:0] for t in out))
+    f_hi = _forward(*sub, robust=True)
+    out = _Forward(
+        *(t.index_copy(0, idx, t_hi.to(t.dtype)) for t, t_hi in zip(out, f_hi, strict=True))
+    )
+    return out, idx, f_hi
+
+
+def _grad_factors(
+    diag: torch.Tensor,
+    kappa: torch.Tensor,
+    res: torch.Tensor,
+    g_log_det: torch.Tensor,
+    g_quad: torch.Tensor,
+) -> tuple[torch.Tensor, ...]:
+    """D⁻¹ (b, 2N), α = D⁻¹ e (b, S, 2N), g_quad·α, 2κ·g_logdet·D⁻¹ (b, 1, 2N), −2κ·g_quad·α."""
+    dinv = diag.reciprocal()
+    alpha = res * dinv.unsqueeze(1)
+    g_alpha = alpha * g_quad.unsqueeze(-1)
+    two_k = 2.0 * kappa
+    scale_ld = (two_k * g_log_det)[:, None, None] * dinv.unsqueeze(1)
+    return dinv, alpha, g_alpha, scale_ld, g_alpha * (-two_k)[:, None, None]
 
 
 def _backward_l(
@@ -160,25 +190,36 @@ def _backward_l(
     """q = diag(L C⁻¹ Lᵀ) (b, 2N) and, when `need_l`, ∂/∂L (b, 2N, R).
 
     factor L (b, 2N, R), chol(C) (b, R, R), y (b, R, S), scale_ld = 2κ·g_logdet·D⁻¹ (b, 1, 2N),
-    outer = −2κ·g_quad·α (b, S, 2N); ∂/∂L = 2κ g_logdet D⁻¹ L C⁻¹ − 2κ g_quad α yᵀ. The chunk
-    temporaries use the transposed (b, R, 2N) layout, where the broadcasts run along the long
-    2N axis, and the last update writes ∂/∂L transposed into its (b, 2N, R) output.
+    outer = −2κ·g_quad·α (b, S, 2N); ∂/∂L = 2κ g_logdet D⁻¹ L C⁻¹ − 2κ g_quad α yᵀ.
     """
     n_batch, dim, rank = factor.shape
-    eye = torch.eye(rank, dtype=chol.dtype, device=chol.device)
-    w = torch.linalg.solve_triangular(chol, eye.expand_as(chol), upper=False)  # chol(C)⁻¹
     q = factor.new_empty(n_batch, dim)
     grad_l = torch.empty_like(factor, memory_format=torch.contiguous_format) if need_l else None
+    if _transposed(rank):  # via W = chol(C)⁻¹, C⁻¹ = Wᵀ W, temporaries (b, R, 2N)
+        eye = torch.eye(rank, dtype=chol.dtype, device=chol.device)
+        w = torch.linalg.solve_triangular(chol, eye.expand_as(chol), upper=False)
+        for c in _chunks(n_batch, dim, rank):
+            u = w[c] @ factor[c].mT  # W Lᵀ
+            torch.sum(u.square(), -2, out=q[c])
+            if grad_l is None:
+                continue
+            t = torch.bmm(w[c].mT, u).mul_(scale_ld[c])  # 2κ g_logdet C⁻¹ Lᵀ D⁻¹
+            if outer.shape[1] == 1:  # one residual per element: a rank-1 update
+                torch.addcmul(t, y[c], outer[c], out=grad_l[c].mT)  # written transposed
+            else:
+                grad_l[c].copy_(t.baddbmm_(y[c], outer[c]).mT)
+        return q, grad_l
+    cinv = torch.cholesky_inverse(chol)  # C⁻¹, temporaries (b, 2N, R)
     for c in _chunks(n_batch, dim, rank):
-        u = w[c] @ factor[c].mT  # W Lᵀ, (b, R, 2N); C⁻¹ = Wᵀ W
-        torch.sum(u.square(), -2, out=q[c])
+        t = factor[c] @ cinv[c] if grad_l is None else torch.bmm(factor[c], cinv[c], out=grad_l[c])
+        torch.sum(t * factor[c], -1, out=q[c])
         if grad_l is None:
             continue
-        t = torch.bmm(w[c].mT, u).mul_(scale_ld[c])  # 2κ g_logdet C⁻¹ Lᵀ D⁻¹
-        if outer.shape[1] == 1:  # one residual per element: a rank-1 update
-            torch.addcmul(t, y[c], outer[c], out=grad_l[c].mT)
+        t.mul_(scale_ld[c].mT)  # 2κ g_logdet D⁻¹ L C⁻¹, in place in grad_l
+        if outer.shape[1] == 1:
+            t.addcmul_(outer[c].mT, y[c].mT)
         else:
-            grad_l[c].copy_(t.baddbmm_(y[c], outer[c]).mT)
+            t.baddbmm_(outer[c].mT, y[c].mT)
     return q, grad_l
 
 
@@ -193,8 +234,9 @@ class _LRPDTerms(torch.autograd.Function):
         factor: torch.Tensor,
         kappa: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        out, idx, chol_hi = _forward_all(r.transpose(0, 1), diag, factor, kappa)
-        ctx.save_for_backward(diag, factor, kappa, idx, chol_hi, out.chol, out.res, out.y)
+        out, idx, f_hi = _forward_all(r.transpose(0, 1), diag, factor, kappa)
+        saved = (out.chol, out.res, out.y, f_hi.chol, f_hi.res, f_hi.y)
+        ctx.save_for_backward(diag, factor, kappa, idx, *saved)
         return out.log_det, out.quad.mT
 
     @staticmethod
@@ -202,23 +244,24 @@ class _LRPDTerms(torch.autograd.Function):
     def backward(
         ctx: Any, g_log_det: torch.Tensor, g_quad: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
-        diag, factor, kappa, idx, chol_hi, chol, res, y = ctx.saved_tensors
+        diag, factor, kappa, idx, chol, res, y, chol_hi, res_hi, y_hi = ctx.saved_tensors
         need_r, need_d, need_l, need_k = ctx.needs_input_grad
-        dinv = diag.reciprocal()
         g_quad = g_quad.mT  # (B, S)
-        alpha = res * dinv.unsqueeze(1)  # Σ⁻¹ r, (B, S, 2N)
-        g_alpha = alpha * g_quad.unsqueeze(-1)  # g_quad·α, (B, S, 2N)
-        grad_r = 2.0 * g_alpha.transpose(0, 1) if need_r else None
+        dinv, alpha, g_alpha, scale_ld, outer = _grad_factors(diag, kappa, res, g_log_det, g_quad)
+        grad_r = 2.0 * g_alpha.transpose(0, 1) if need_r else None  # 2 g_quad·α
         if not (need_d or need_l or need_k):
             return grad_r, None, None, None
-        two_k = 2.0 * kappa
-        scale_ld = (two_k * g_log_det)[:, None, None] * dinv.unsqueeze(1)  # 2κ·g_logdet·D⁻¹
-        outer = g_alpha * (-two_k)[:, None, None]  # −2κ·g_quad·α, (B, S, 2N)
         q, grad_l = _backward_l(factor, chol, y, scale_ld, outer, need_l=need_l)
-        if idx.numel():  # the elements whose float32 Cholesky failed: again in float64
+        if idx.numel():  # the elements whose float32 Cholesky failed: again in float64, from
+            # the float64 forward (∂/∂L is a difference of large terms there)
             hi = torch.float64
-            args = (factor[idx].to(hi), chol_hi, y[idx].to(hi), scale_ld[idx].to(hi))
-            q_hi, gl_hi = _backward_l(*args, outer[idx].to(hi), need_l=need_l)
+            sub = (diag[idx].to(hi), kappa[idx].to(hi), res_hi)
+            _, _, _, scale_hi, outer_hi = _grad_factors(
+                *sub, g_log_det[idx].to(hi), g_quad[idx].to(hi)
+            )
+            q_hi, gl_hi = _backward_l(
+                factor[idx].to(hi), chol_hi, y_hi, scale_hi, outer_hi, need_l=need_l
+            )
             q.index_copy_(0, idx, q_hi.to(q.dtype))
             if grad_l is not None and gl_hi is not None:
                 grad_l.index_copy_(0, idx, gl_hi.to(grad_l.dtype))
