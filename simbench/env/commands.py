@@ -18,6 +18,7 @@ from simbench.env.rollout import (
     summarize,
     variant_config,
 )
+from simbench.env.rollout_journal import RolloutJournal, journal_path, rollout_fingerprint
 from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
 from simbench.io import atomic_write_json
@@ -49,6 +50,9 @@ def _rollout(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
     )
+    journal = None
+    if out is not None:  # resumable: finished episodes are journaled next to the results
+        journal = RolloutJournal.open(journal_path(out), rollout_fingerprint(spec))
     start = time.perf_counter()
     results = run_rollouts(
         spec,
@@ -56,6 +60,7 @@ def _rollout(args: argparse.Namespace) -> int:
         progress=not args.json,
         executor=args.executor,
         ray_address=args.ray_address,
+        journal=journal,
     )
     summary = {
         "scenario": args.scenario,
@@ -71,7 +76,13 @@ def _rollout(args: argparse.Namespace) -> int:
     }
     summary = jsonable(summary)
     if out is not None:
-        atomic_write_json(out, {"summary": summary, "episodes": jsonable(results)})
+        # Wall-clock times stay out of the file: the same command gives the same bytes, also
+        # when it was killed and resumed.
+        untimed = [{k: v for k, v in r.items() if k != "wall_s"} for r in jsonable(results)]
+        kept = {k: v for k, v in summary.items() if k != "wall_s"}
+        atomic_write_json(out, {"summary": kept, "episodes": untimed})
+        assert journal is not None
+        journal.remove()
     if args.json:
         print(json.dumps(summary, sort_keys=True, allow_nan=False))
     else:
@@ -111,6 +122,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--planner-param", action="append", metavar="KEY=VALUE", help="planner config key"
     )
-    p.add_argument("--out", help="also write the summary and every episode's scores (JSON)")
+    p.add_argument(
+        "--out",
+        help="also write the summary and every episode's scores (JSON); resumable: a killed "
+        "run started again with the same arguments runs only the missing episodes",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_rollout)

@@ -29,6 +29,7 @@ import numpy as np
 
 from simbench.config import check_range
 from simbench.env.backend import SimulatorError
+from simbench.env.rollout_journal import RolloutJournal
 from simbench.errors import ConfigError, SimbenchError
 from simbench.executors import make_executor
 
@@ -175,20 +176,33 @@ def run_rollouts(
     *,
     executor: str = "local",
     ray_address: str | None = None,
+    journal: RolloutJournal | None = None,
 ) -> list[dict[str, Any]]:
     """Every episode of every variant, in (episode, variant) order whatever `workers` and
     `executor` ("local": inline for one worker, else spawned processes; "ray": Ray tasks on
-    `ray_address` or ``$RAY_ADDRESS``, else on a local Ray instance; `simbench.executors`)."""
+    `ray_address` or ``$RAY_ADDRESS``, else on a local Ray instance; `simbench.executors`).
+
+    journal: episodes found in it are not run again, and every episode run is recorded in it
+    as it finishes (`simbench.env.rollout_journal`); rows are then in `jsonable` form."""
     check_range("workers", workers, 1, 1024)
     runner = make_executor(executor, workers, address=ray_address)
     validate(spec)
-    tasks = [(spec, i) for i in range(spec.episodes)]
-    it = runner.map_ordered(_run_task, tasks)
+    done = (
+        {} if journal is None else {i: journal.done[i] for i in journal.done if i < spec.episodes}
+    )
+    tasks = [(spec, i) for i in range(spec.episodes) if i not in done]
+    it = runner.as_completed(_run_task, tasks)
     if progress:
         from tqdm import tqdm
 
         it = tqdm(it, total=len(tasks), desc="episodes", unit="ep")
-    return [row for rows in it for row in rows]
+    for k, rows in it:
+        episode = tasks[k][1]
+        if journal is not None:
+            rows = jsonable(rows)
+            journal.record(episode, rows)
+        done[episode] = rows
+    return [row for i in range(spec.episodes) for row in done[i]]
 
 
 def jsonable(obj: Any) -> Any:

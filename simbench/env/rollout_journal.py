@@ -1,0 +1,111 @@
+"""The per-episode journal of a `simbench rollout --out FILE` run (``FILE.progress.jsonl``).
+
+Line 1 is the run's fingerprint: everything that decides an episode's result (env id, the
+shared and per-variant env configs, the planner config, the root seed, simbench's version), not
+the number of episodes, since episode i does not depend on it. Every further line holds the
+rows of one finished episode (all its variants), appended and fsynced as soon as the episode
+is done, in whatever order episodes finish. A rerun with the same fingerprint runs only the
+episodes not in the journal, so a killed run (or a run that lost a worker) resumes where it
+stopped, and asking for more episodes extends a finished one; the results are those of an
+uninterrupted run, as every episode takes its seeds from its index. A torn or damaged line
+is dropped (that episode runs again); a journal of another run is an error naming the first
+differing key. The journal is removed once the results file is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from simbench import __version__
+from simbench.data.manifest import first_difference
+from simbench.errors import ConfigError
+from simbench.io import atomic_write_bytes
+
+JOURNAL_SUFFIX = ".progress.jsonl"
+
+
+def _line(obj: Any) -> bytes:
+    return (json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str) + "\n").encode()
+
+
+def rollout_fingerprint(spec: Any) -> dict[str, Any]:
+    """What makes episode i of two runs the same (a `RolloutSpec`, less its episode count)."""
+    return json.loads(
+        json.dumps(
+            {
+                "simbench_version": __version__,
+                "env_id": spec.env_id,
+                "env_config": spec.env_config,
+                "variants": [list(v) for v in spec.variants],
+                "planner": spec.planner,
+                "seed": spec.seed,
+            },
+            sort_keys=True,
+            default=str,
+        )
+    )
+
+
+class RolloutJournal:
+    """Append-only record of the finished episodes of one rollout fingerprint."""
+
+    def __init__(self, path: Path, done: dict[int, list[dict[str, Any]]]) -> None:
+        self.path = path
+        self.done = done
+
+    @classmethod
+    def open(cls, path: str | Path, fingerprint: dict[str, Any]) -> RolloutJournal:
+        path = Path(path)
+        if not path.exists():
+            atomic_write_bytes(path, _line({"fingerprint": fingerprint}))
+            return cls(path, {})
+        lines = path.read_bytes().split(b"\n")
+        try:
+            header = json.loads(lines[0])["fingerprint"]
+        except (IndexError, KeyError, TypeError, ValueError):
+            raise ConfigError(
+                f"unreadable rollout journal {path}; delete it to start over"
+            ) from None
+        diff = first_difference(header, fingerprint)
+        if diff is not None:
+            raise ConfigError(
+                f"{path} is the journal of a rollout with a different {diff}; delete it or "
+                "choose another --out"
+            )
+        done: dict[int, list[dict[str, Any]]] = {}
+        kept = [lines[0]]
+        for line in lines[1:]:
+            try:
+                entry = json.loads(line)
+                episode, rows = int(entry["episode"]), entry["rows"]
+                if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+                    raise TypeError("rows")
+            except (ValueError, TypeError, KeyError):
+                continue  # torn (killed mid-write) or damaged: that episode runs again
+            done[episode] = rows
+            kept.append(line)
+        if len(kept) != len([x for x in lines if x]):
+            atomic_write_bytes(path, b"".join(x + b"\n" for x in kept))
+        return cls(path, done)
+
+    def record(self, episode: int, rows: list[dict[str, Any]]) -> None:
+        """Append episode `episode`'s rows durably."""
+        with open(self.path, "ab") as f:
+            f.write(_line({"episode": episode, "rows": rows}))
+            f.flush()
+            os.fsync(f.fileno())
+        self.done[episode] = rows
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def journal_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.name + JOURNAL_SUFFIX)
+
+
+__all__ = ["JOURNAL_SUFFIX", "RolloutJournal", "journal_path", "rollout_fingerprint"]
