@@ -72,7 +72,9 @@ def atomic_savez(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
                 with zf.open(info, "w", force_zip64=True) as f:
                     # asarray, not ascontiguousarray: the latter turns 0-d arrays into 1-d.
-                    np.lib.format.write_array(f, np.asarray(arrays[name], order="C"))
+                    np.lib.format.write_array(
+                        f, np.asarray(arrays[name], order="C"), allow_pickle=False
+                    )  # no pickle anywhere: an object array is refused on write too
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:

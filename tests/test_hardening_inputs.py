@@ -287,3 +287,13 @@ def test_a_damaged_journal_line_in_the_middle_resumes_to_the_same_bytes(ws: Path
     result = generate_dataset(tiny_scenario(scenes=3, per_shard=1), root, progress=False)
     assert (result.written, result.reused) == (2, 1)
     assert {p.name: p.read_bytes() for p in sorted(root.iterdir())} == reference
+
+
+def test_no_pickle_on_write_either(tmp_path: Path) -> None:
+    import numpy as np
+
+    from simbench.io import atomic_savez
+
+    with pytest.raises(ValueError, match="allow_pickle=False"):
+        atomic_savez(tmp_path / "x.npz", {"a": np.array([{"code": 1}], dtype=object)})
+    assert not list(tmp_path.iterdir())  # nothing left behind, not even the temp file

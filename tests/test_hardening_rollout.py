@@ -3,6 +3,8 @@ killed run started again runs only the missing episodes and writes the same byte
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import signal
 import subprocess
@@ -29,8 +31,17 @@ def _argv(out: Path, *extra: str) -> list[str]:
 
 def test_a_killed_rollout_resumes_to_the_bytes_of_an_uninterrupted_one(tmp_path, capsys):
     whole = tmp_path / "whole.json"
-    assert main(_argv(whole)) == 0
+    table = tmp_path / "whole.csv"
+    assert main(_argv(whole, "--csv", str(table))) == 0
     assert not journal_path(whole).exists()  # removed once the results are written
+    episodes = json.loads(whole.read_text())["episodes"]
+    with open(table, newline="") as f:
+        rows = list(csv.DictReader(f))  # the tidy table: one row per episode and variant
+    assert len(rows) == len(episodes) == 2 * EPISODES
+    for row, ep in zip(rows, episodes, strict=True):
+        assert (int(row["episode"]), row["variant"]) == (ep["episode"], ep["variant"])
+        for key in ("score", "collision", "progress_m"):
+            assert (float(row[key]) if row[key] else None) == ep.get(key)
 
     resumed = tmp_path / "resumed.json"
     journal = journal_path(resumed)

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import json
 import time
+from pathlib import Path
+from typing import Any
 
 from simbench.cli_args import output_path, params_from_args, seed_type
 from simbench.config import check_range
 from simbench.env.rollout import (
     DEFAULT_VARIANTS,
+    REPORTED,
     RolloutSpec,
     forecaster_config,
     format_table,
@@ -21,7 +26,7 @@ from simbench.env.rollout import (
 from simbench.env.rollout_journal import RolloutJournal, journal_path, rollout_fingerprint
 from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
-from simbench.io import atomic_write_json
+from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.scenario import load_scenario
 
 ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
@@ -32,6 +37,7 @@ def _rollout(args: argparse.Namespace) -> int:
     check_range("--workers", args.workers, 1, 1024)
     check_range("--episode-s", args.episode_s, 0.1, 3600.0)
     out = output_path(args.out) if args.out else None  # before the episodes run
+    csv_out = output_path(args.csv, ".csv") if args.csv else None
     load_scenario(args.scenario)  # a bad scenario fails here, not in every worker
     sources = args.map_source or list(DEFAULT_VARIANTS)
     if len(set(sources)) != len(sources):
@@ -83,11 +89,25 @@ def _rollout(args: argparse.Namespace) -> int:
         atomic_write_json(out, {"summary": kept, "episodes": untimed})
         assert journal is not None
         journal.remove()
+    if csv_out is not None:
+        write_episode_csv(csv_out, jsonable(results))
     if args.json:
         print(json.dumps(summary, sort_keys=True, allow_nan=False))
     else:
         print(format_table(summary))
     return 0
+
+
+def write_episode_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """One line per (episode, variant): identifiers, `REPORTED` metrics, reason, failure.
+    Empty cells are metrics without data (a failed episode, nothing to score)."""
+    columns = ["episode", "variant", "env_seed", "reason", *REPORTED, "failed"]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, columns, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if row.get(k) is None else row[k] for k in columns})
+    atomic_write_bytes(path, buf.getvalue().encode())
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -126,6 +146,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--out",
         help="also write the summary and every episode's scores (JSON); resumable: a killed "
         "run started again with the same arguments runs only the missing episodes",
+    )
+    p.add_argument(
+        "--csv",
+        help="also write every episode's scores as a tidy table (one row per episode "
+        "and variant), for pandas/polars",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_rollout)
