@@ -4,10 +4,15 @@ Episode start: SUMO loads the road build's network, gets randomTrips-style deman
 departures of `insertion_rate` vehicles per second over the warm-up and the episode, random
 routed trips, as the `sumo` traffic backend) and an ego vehicle ``"ego"`` on random routes
 chained to `EGO_ROUTE_MARGIN` times the episode's free-flow time, departing so that SUMO has
-driven it through the history window when the warm-up ends. From then on SUMO never moves the
-ego: every step places it with ``libsumo.vehicle.moveToXY(..., keepRoute=2)`` (exact position,
-mapped to the closest lane of the whole network, its route extended or replaced as it goes),
-so the other vehicles see it on their lanes, follow it, yield to it and react to its speed
+driven it through the history window when the warm-up ends; if SUMO is changing the ego's lane
+then (a continuous lane change, ``lane_change_duration`` > 0), the warm-up goes on until that
+lane change is over, as SUMO 1.28 segfaults when moveToXY takes over a vehicle mid-lane-change
+and has put it on the outermost lane by the manoeuvre's half-way point (`_settled`; issue 16).
+A draw whose ego finds no route or cannot enter the network is replaced by the next draw from
+the same rng, up to `MAX_DRAWS` (reset's info says ``traffic_redraws``). From then on SUMO
+never moves the ego: every step places it with ``vehicle.moveToXY(..., keepRoute=2)`` (exact
+position, mapped to the closest lane of the whole network, its route extended or replaced as
+it goes), so the other vehicles see it on their lanes, follow it, yield to it and react to its speed
 (SUMO derives the ego's speed from the distance it was moved). Where the ego's front bumper is
 beyond the edge of every lane, SUMO is given the nearest point on the nearest lane instead:
 SUMO 1.28 segfaults when a vehicle moved this way leaves the network with traffic around
