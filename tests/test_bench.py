@@ -141,7 +141,7 @@ def _report() -> dict:
         },
         "prediction": {
             v: {"minADE6": pm, "minFDE6": pm, "MR": pm}
-            for v in ("gt", "det", "iid-laplace", "lrpd", "constant_velocity")
+            for v in ("none", "gt", "det", "iid-laplace", "lrpd", "constant_velocity")
         },
         "closed_loop": {v: dict(loop) for v in ("gt", "det", "iid-laplace", "lrpd")},
         "sweep": [{"length_scale": 0.0}],
@@ -161,6 +161,9 @@ def test_validate_report_accepts_the_schema_and_rejects_deviations() -> None:
     bad.append(r)
     r = _report()
     del r["prediction"]["constant_velocity"]
+    bad.append(r)
+    r = _report()
+    del r["prediction"]["none"]  # Table II's no-map row is part of the schema
     bad.append(r)
     r = _report()
     r["closed_loop"]["gt"]["episodes"] = 0

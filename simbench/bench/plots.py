@@ -126,7 +126,10 @@ def plot_sweep_safety(loop: dict[str, Any], out: Path) -> None:
             ax.set_ylim(-0.02, 1.02)  # a rate: keep the whole [0, 1] in view
         ax.legend(fontsize=8)
     n = rows[0]["variants"][SWEEP_VARIANTS[0]]["episodes"]
-    fig.suptitle(f"Closed-loop safety against ℓ ({n} episode(s) per point, 95 % CI)", fontsize=10)
+    title = f"Closed-loop safety against ℓ (n = {n} paired episode(s) per point, 95 % CI)"
+    if n < 5:  # say so on the figure: a point of one episode is an outcome, not a rate
+        title += f"\nn = {n}: single outcomes, not rates; no difference here is significant"
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -23,8 +23,13 @@ from simbench.errors import ConfigError
 
 HEADS = ("det", "iid-laplace", "lrpd")
 PREDICTION_VARIANTS = ("gt", "det", "iid-laplace", "lrpd")
+# Table II's reference row without any map: what history alone predicts (prediction only,
+# it does not drive). Its reference checkpoint is optional: trained when missing.
+NO_MAP = "none"
+TABLE2_VARIANTS = (NO_MAP, *PREDICTION_VARIANTS)
 # The predictor config each variant starts from: GT and det maps carry no uncertainty.
 PREDICTOR_CONFIGS = {
+    "none": "predictor-det",
     "gt": "predictor-det",
     "det": "predictor-det",
     "iid-laplace": "predictor-iid",
@@ -285,10 +290,12 @@ def public_presets() -> list[str]:
 
 __all__ = [
     "HEADS",
+    "NO_MAP",
     "OBSERVATION_SOURCES",
     "PREDICTION_VARIANTS",
     "PREDICTOR_CONFIGS",
     "PRESETS",
+    "TABLE2_VARIANTS",
     "Preset",
     "get_preset",
     "public_presets",

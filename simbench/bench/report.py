@@ -4,11 +4,12 @@
 
     {"mapping":     {head: {"mAP", "nll", "kl_to_truth", "coverage90"}},
      "prediction":  {variant: {"minADE6", "minFDE6", "MR"}}, each {"ego": x, "all": y},
+                   (the sweep's rows have no "none": it evaluates map-based predictors)
      "closed_loop": {variant: {"collision_rate", "offroad_rate", "score", "episodes"}},
      "sweep":       [{"length_scale", "oracle_nll", "mapping", "prediction", "closed_loop"}],
      "preset": str, "seed": int}
 
-heads det, iid-laplace, lrpd; prediction variants gt, det, iid-laplace, lrpd,
+heads det, iid-laplace, lrpd; prediction variants none (no map), gt, det, iid-laplace, lrpd,
 constant_velocity; closed-loop variants gt, det, iid-laplace, lrpd. Numbers are rounded to
 6 significant digits; null only where a metric is undefined (the det head has no density, so
 its NLL, KL and coverage are null). Nothing in it depends on timing or on the machine.
@@ -22,17 +23,19 @@ from pathlib import Path
 from typing import Any
 
 from simbench.bench.closed_loop import BASELINE, SWEEP_VARIANTS
-from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, Preset
+from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, TABLE2_VARIANTS, Preset
 from simbench.errors import DataError
 from simbench.io import atomic_write_bytes, atomic_write_json
 
-REPORT_VERSION = 1
+REPORT_VERSION = 2  # 2: Table II has the no-map row
 EVALS = ("mapping", "prediction", "closed_loop", "sweep")
 MAPPING_KEYS = ("mAP", "nll", "kl_to_truth", "coverage90")
 PREDICTION_KEYS = ("minADE6", "minFDE6", "MR")
 CLOSED_LOOP_KEYS = ("collision_rate", "offroad_rate", "score", "episodes")
 REPORT_KEYS = ("mapping", "prediction", "closed_loop", "sweep", "preset", "seed")
-PREDICTION_ROWS = (*PREDICTION_VARIANTS, "constant_velocity")
+PREDICTION_ROWS = (*TABLE2_VARIANTS, "constant_velocity")
+# Fewer paired episodes than this per cell and closed-loop numbers are outcomes, not rates.
+MIN_RATE_EPISODES = 5
 
 
 def number(x: Any) -> float | int | None:
@@ -72,7 +75,8 @@ def _prediction_row(r: dict[str, Any]) -> dict[str, Any]:
 
 
 def _prediction_table(result: dict[str, Any]) -> dict[str, Any]:
-    table = {v: _prediction_row(result[v]) for v in PREDICTION_VARIANTS}
+    # the sweep evaluates the map-based predictors only; Table II also has no map
+    table = {v: _prediction_row(result[v]) for v in TABLE2_VARIANTS if v in result}
     table["constant_velocity"] = _prediction_row(result["gt"]["constant_velocity"])
     return table
 
@@ -232,8 +236,10 @@ def markdown(
         "## Table II — motion prediction (validation)",
         "",
         "minADE6 / minFDE6 in metres (best of K = 6 modes by FDE), MR = fraction with "
-        "minFDE > 2 m; ego = the ego vehicle, all = every agent. Constant velocity has one "
-        "mode, so its min over modes is its single-mode error.",
+        "minFDE > 2 m; ego = the ego vehicle, all = every agent. `none` is the predictor "
+        "trained and evaluated without any map (what history alone predicts), the floor the "
+        "map rows must beat. Constant velocity has one mode, so its min over modes is its "
+        "single-mode error.",
         "",
         "| variant | minADE6 ego | minFDE6 ego | MR ego | minADE6 all | minFDE6 all | MR all |",
         "|---|---|---|---|---|---|---|",
@@ -288,14 +294,27 @@ def markdown(
         "",
         f"Mappers and predictors as above (trained at the scenario's ℓ), evaluated on "
         f"{preset.sweep_scenes} scene(s) per ℓ with the same roads and traffic; closed loop "
-        f"{preset.sweep_episodes} episode(s) per ℓ and variant. ℓ = 0 m is iid noise.",
+        f"{preset.sweep_episodes} episode(s) per ℓ and variant (n below), rates with their "
+        "95 % bootstrap intervals and the paired Δscore LRPD − iid. ℓ = 0 m is iid noise.",
+    ]
+    if preset.sweep_episodes < MIN_RATE_EPISODES:
+        lines += [
+            "",
+            f"**n = {preset.sweep_episodes} per ℓ**: these closed-loop cells are single "
+            "outcomes, not rates, and no difference between them is significant; "
+            "`benchmarks/structure_grid.py` runs the paired grid with the n it needs.",
+        ]
+    lines += [
         "",
         "| ℓ (m) | oracle NLL | NLL iid | NLL lrpd | KL iid | KL lrpd | minFDE6 iid | "
-        "minFDE6 lrpd | collision iid | collision lrpd | score iid | score lrpd |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "minFDE6 lrpd | collision iid | collision lrpd | score iid | score lrpd "
+        "| Δscore lrpd − iid | n |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for row in report["sweep"]:
-        m, pr, cl = row["mapping"], row["prediction"], row["closed_loop"]
+    for row, loop_row in zip(report["sweep"], loop["sweep"]):
+        m, pr = row["mapping"], row["prediction"]
+        cl = loop_row["variants"]
+        delta = cl["lrpd"][f"minus_{BASELINE}"].get("score")
         cells = [
             f"{row['length_scale']:g}",
             _f(row["oracle_nll"], 2),
@@ -305,8 +324,13 @@ def markdown(
             _f(m["lrpd"]["kl_to_truth"], 2),
             _f(pr["iid-laplace"]["minFDE6"]["all"]),
             _f(pr["lrpd"]["minFDE6"]["all"]),
-            *(_f(cl[v]["collision_rate"], 2) for v in SWEEP_VARIANTS),
-            *(_f(cl[v]["score"]) for v in SWEEP_VARIANTS),
+            *(
+                _ci(cl[v]["collision_rate"], cl[v]["collision_rate_ci95"], 2)
+                for v in SWEEP_VARIANTS
+            ),
+            *(_ci(cl[v]["score"], cl[v]["score_ci95"]) for v in SWEEP_VARIANTS),
+            _ci(delta["mean"], delta["ci95"], signed=True) if delta else "—",
+            str(cl[SWEEP_VARIANTS[0]]["episodes"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Figures", ""]

@@ -31,7 +31,14 @@ from typing import Any
 
 from simbench.bench import stages as st
 from simbench.bench.journal import StageJournal, locked, spec_hash
-from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, Preset, get_preset
+from simbench.bench.presets import (
+    HEADS,
+    NO_MAP,
+    PREDICTION_VARIANTS,
+    TABLE2_VARIANTS,
+    Preset,
+    get_preset,
+)
 from simbench.bench.reference import (
     REFERENCE_ROOT,
     find_reference,
@@ -142,9 +149,9 @@ class BenchPlan:
                 "threads": p.threads,
                 "train_data": train_data,
             }
-        for variant in PREDICTION_VARIANTS:
+        for variant in TABLE2_VARIANTS:
             config = st.predictor_config(p, variant, self.model_seed)
-            maps = "gt" if variant == "gt" else self.recipes[f"mapper-{variant}"]
+            maps = variant if variant in ("gt", NO_MAP) else self.recipes[f"mapper-{variant}"]
             self.recipes[f"predictor-{variant}"] = {
                 "kind": "predictor",
                 "variant": variant,
@@ -156,7 +163,8 @@ class BenchPlan:
         if not make_reference:
             for name, recipe in self.recipes.items():
                 ref = find_reference(reference_root, p.name, name, recipe)
-                if ref is None and p.reference == "require":
+                optional = name == f"predictor-{NO_MAP}"  # newer than some reference sets
+                if ref is None and p.reference == "require" and not optional:
                     raise missing_reference_error(reference_root, p.name, name)
                 if ref is not None:
                     self.references[name] = ref
@@ -180,7 +188,7 @@ class BenchPlan:
             for head in HEADS:
                 if f"predictor-{head}" not in self.references:
                     self._export_stage(head, "train")
-        for variant in PREDICTION_VARIANTS:
+        for variant in TABLE2_VARIANTS:
             self._model_stage(
                 f"predictor-{variant}", f"predictor/{variant}", self._train_predictor(variant)
             )
@@ -221,10 +229,11 @@ class BenchPlan:
     def _train_predictor(self, variant: str) -> Stage:
         recipe = self.recipes[f"predictor-{variant}"]
         config = st.predictor_config(self.preset, variant, self.model_seed)
-        deps = ("data/train",) if variant == "gt" else ("data/train", f"maps/{variant}/train")
+        builtin = variant in ("gt", NO_MAP)
+        deps = ("data/train",) if builtin else ("data/train", f"maps/{variant}/train")
 
         def run(work: Path) -> dict[str, Any]:
-            maps = "gt" if variant == "gt" else self.path(f"maps/{variant}/train")
+            maps = variant if builtin else self.path(f"maps/{variant}/train")
             return st.train_predictor(config, self.path("data/train"), maps, work, self.progress)
 
         return Stage(
@@ -294,8 +303,9 @@ class BenchPlan:
         )
 
         def prediction(work: Path) -> dict[str, Any]:
-            runs = {v: self.path(f"predictor/{v}") for v in PREDICTION_VARIANTS}
-            result = st.evaluate_predictors(runs, self.path("data/val"), self._maps("val"))
+            runs = {v: self.path(f"predictor/{v}") for v in TABLE2_VARIANTS}
+            maps = {**self._maps("val"), NO_MAP: NO_MAP}
+            result = st.evaluate_predictors(runs, self.path("data/val"), maps)
             st.write_json(work, result)
             return {v: r["minADE6"]["all"] for v, r in result.items()}
 
@@ -304,7 +314,7 @@ class BenchPlan:
                 "eval/prediction",
                 "eval/prediction.json",
                 {"kind": "eval-prediction", **common},
-                (*predictors, *val_maps, "data/val"),
+                (*predictors, f"predictor/{NO_MAP}", *val_maps, "data/val"),
                 prediction,
             )
         )
