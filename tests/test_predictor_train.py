@@ -286,3 +286,15 @@ def test_empty_scenes_and_missing_tracks(ws: Path, run_gt: Path, capsys) -> None
     assert "no keyframe with an agent to forecast" in err
     with pytest.raises(DataError, match="needs 25"):
         PredictorDataset(ws / "data", "gt", 3, 25, 30)
+
+
+def test_exported_maps_give_invariant_features(ws: Path) -> None:
+    """An LRPD export's dense Σ = D + κ·L·Lᵀ gives the gauge-invariant features, with the
+    same marginals the pooled encoder reads."""
+    ds = PredictorDataset(ws / "data", ws / "maps-data", 3, 20, 30, invariant=True)
+    est = next(m for _, m in ds.items if len(m.classes))
+    assert est.invariant is not None and est.invariant.shape == (*est.mean.shape[:2], 6)
+    assert np.isfinite(est.invariant).all() and np.abs(est.invariant).max() > 0
+    s_t, s_n = est.invariant[..., 0], est.invariant[..., 1]
+    total = np.trace(est.point_cov, axis1=-2, axis2=-1)  # the trace is rotation-invariant
+    np.testing.assert_allclose(s_t**2 + s_n**2, total, rtol=1e-3, atol=1e-6)

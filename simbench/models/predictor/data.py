@@ -276,8 +276,12 @@ class PredictionStore:
         if self.invariant:  # from this keyframe's dense Σ (2N × 2N per element: small)
             raw = torch.from_numpy(s["raw"][row][keep]).double()
             dist = self._cls.from_raw(
-                raw, 2 * self.num_points, rank=self._rank_raw, kappa=self.kappa
-            )
+                raw,
+                2 * self.num_points,
+                rank=self._rank_raw,
+                kappa=self.kappa,
+                floor=self.manifest.get("floor"),
+            )  # as in `_shard`
             inv = invariant_features(mean, dist.covariance().numpy())
         return MapEstimate(
             classes=scores.argmax(-1)[keep].astype(np.int64),
