@@ -297,3 +297,29 @@ def test_no_pickle_on_write_either(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="allow_pickle=False"):
         atomic_savez(tmp_path / "x.npz", {"a": np.array([{"code": 1}], dtype=object)})
     assert not list(tmp_path.iterdir())  # nothing left behind, not even the temp file
+
+
+def test_a_write_the_os_refuses_is_one_line_and_leaves_no_partial_plot(ws: Path) -> None:
+    # A file-size limit makes the PNG write fail the way a full disk does (an OSError from
+    # write), without root or a real full disk.
+    import subprocess
+    import sys
+
+    script = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))\n"
+        "from simbench.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    out = ws / "limited"
+    out.mkdir(exist_ok=True)
+    argv = ["plot", str(ws / "data"), "--frame", "0", "--out", str(out / "frame.png")]
+    done = subprocess.run(
+        [sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=300
+    )
+    lines = [line for line in done.stderr.splitlines() if line.startswith("simbench: error:")]
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert "too large" in lines[0].lower()
+    assert not list(out.iterdir())  # no half-written PNG, no temp file
