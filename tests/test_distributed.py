@@ -49,6 +49,7 @@ from simbench.train.mapper import (
     build_mapper,
     collate,
     load_mapper_run,
+    mapper_proposals,
     parameter_groups,
     train_mapper,
 )
@@ -75,6 +76,7 @@ d_model = 16
 num_heads = 2
 num_layers = 2
 dim_feedforward = 32
+{model_extra}
 [train]
 epochs = 2
 batch_size = {batch}
@@ -101,7 +103,7 @@ num_threads = 1
 """
 SEED = "3"
 GRAD_RTOL = 1e-5  # DDP vs full-batch gradient, relative to the largest gradient entry
-OUT_ATOL = 1e-5  # outputs of the trained models
+OUT_ATOL = 1e-5  # outputs of the trained models (relative to their magnitude, at least 1)
 WEIGHT_ATOL = 1e-5  # weights, where Adam's gradient RMS shows a real gradient
 RMS_FLOOR = 1e-5  # below this gradient RMS, Adam amplifies rounding noise (see the docstring)
 ADAM_STEP = 3.2  # Adam's step bound in units of lr: (1 - beta1) / sqrt(1 - beta2)
@@ -137,8 +139,15 @@ def ws(tmp_path_factory) -> Path:
     write_synthetic_dataset(root / "mdata", frames=5, seed=1, per_shard=4)
     generate_dataset(tiny_scenario(scenes=3, per_shard=2, duration_s=8.5), root / "pdata",
                      progress=False)  # fmt: skip
-    (root / "m.toml").write_text(MAPPER.format(batch=4))
-    (root / "m3.toml").write_text(MAPPER.format(batch=3))
+    # Trained-weight comparisons use the raster-only mapper with the plain NLL: seeded from the
+    # observation, and with the faithful NLL kept out of the trunk, the tiny trunk's gradients
+    # are so weak that Adam turns float rounding into weight differences above WEIGHT_ATOL.
+    # The gradient test runs the shipped defaults (proposals, faithful NLL recomputed outside
+    # the DDP forward), where the gradients themselves are compared.
+    plain = 'proposals = "none"\n[loss]\nnll_gradient = "full"'
+    (root / "m.toml").write_text(MAPPER.format(batch=4, model_extra=plain))
+    (root / "m3.toml").write_text(MAPPER.format(batch=3, model_extra=plain))
+    (root / "mf.toml").write_text(MAPPER.format(batch=4, model_extra=""))
     (root / "p.toml").write_text(PREDICTOR.format(dropout=0.0, batch=4))
     (root / "pdrop.toml").write_text(PREDICTOR.format(dropout=0.1, batch=4))
     (root / "p3.toml").write_text(PREDICTOR.format(dropout=0.0, batch=3))
@@ -198,18 +207,18 @@ def _gradients(ws: Path, ctx: DistContext) -> dict[str, torch.Tensor]:
     stand-in); predictor: keyframes 0-3.
     """
     found: dict[str, torch.Tensor] = {}
-    cfg = load_mapper_config(ws / "m.toml")
+    cfg = load_mapper_config(ws / "mf.toml")
     ds = MapDataset(ws / "mdata")
     for case, idx, no_gt in (("mapper-nogt", [0, 1, 2, 3], [2, 3]), ("mapper-one", [4], [])):
         full = collate([ds[i] for i in idx])
         full["gt_mask"][no_gt] = False
         one = build_mapper(cfg.model, 0)
-        mapper_loss(one, one(full["raster"]), full, cfg.loss, 0.5)["total"].backward()
+        mapper_loss(one, one.forward_batch(full), full, cfg.loss, 0.5)["total"].backward()
         model = build_mapper(cfg.model, 0)
         net = ctx.wrap(model)
         local, real = ctx.shard(list(range(len(idx))))
         batch = _local(full, local)
-        outputs = net(batch["raster"])
+        outputs = net(batch["raster"], mapper_proposals(model, batch))
         terms = mapper_loss(model, outputs, batch, cfg.loss, 0.5)
         matched = int(batch["gt_mask"].sum(-1).clamp(max=cfg.model.num_queries).sum())
         loss, _ = ctx.reduce_loss(terms, "total", matched, real, outputs)
@@ -336,12 +345,13 @@ def test_mapper_ddp_equals_one_process(single: Path, ddp: Path) -> None:
     m_one, cfg, _ = load_mapper_run(one)
     m_two, _, _ = load_mapper_run(two)
     ds = MapDataset(ddp / "mdata")
-    raster = collate([ds[i] for i in range(len(ds))])["raster"]
+    whole = collate([ds[i] for i in range(len(ds))])
     with torch.no_grad():
-        for oa, ob in zip(m_one(raster), m_two(raster)):
+        for oa, ob in zip(m_one.forward_batch(whole), m_two.forward_batch(whole)):
             for field in ("logits", "points", "extra"):
                 x, y = getattr(oa, field), getattr(ob, field)
-                assert float((x - y).abs().max()) <= OUT_ATOL, field
+                scale = max(1.0, float(x.abs().max()))  # points are metres, up to 30 m
+                assert float((x - y).abs().max()) <= OUT_ATOL * scale, field
     decay, no_decay = parameter_groups(m_one)
     rms = adam_rms(ck_one, decay + no_decay)
     signal, noise, frac = compare_weights(ck_one.model, ck_two.model, rms)

@@ -92,7 +92,7 @@ def test_matching_is_ordering_invariant() -> None:
 def test_forward_shapes_and_loss_for_every_head(head: str, batch: dict) -> None:
     cfg = small_config(head)
     model = build_mapper(cfg, 0)
-    outputs = model(batch["raster"])
+    outputs = model.forward_batch(batch)
     assert len(outputs) == cfg.num_layers
     out = outputs[-1]
     assert out.logits.shape == (2, 10, 4)
@@ -116,7 +116,7 @@ def test_overfitting_two_frames(batch: dict) -> None:
     loss_cfg = LossConfig()
     losses = []
     for _ in range(60):
-        outputs = model(batch["raster"])
+        outputs = model.forward_batch(batch)
         terms = mapper_loss(model, outputs, batch, loss_cfg, kappa=0.0)
         opt.zero_grad()
         terms["total"].backward()
@@ -125,7 +125,7 @@ def test_overfitting_two_frames(batch: dict) -> None:
         losses.append(float(terms["total"].detach()))
     assert losses[-1] < 0.2 * losses[0]
     with torch.no_grad():
-        out = model(batch["raster"])[-1]
+        out = model.forward_batch(batch)[-1]
     mt, _ = match_batch(model, out, batch, loss_cfg)
     err = (out.points[mt.batch, mt.query] - mt.target).norm(dim=-1).mean()
     assert float(err) < 2.5  # metres; an untrained model is ~10 m off
@@ -161,6 +161,9 @@ def test_point_count_mismatch_is_a_data_error(batch: dict) -> None:
     from simbench.errors import DataError
 
     model = build_mapper(small_config("det", num_points=10), 0)
-    out = model(batch["raster"])[-1]
     with pytest.raises(DataError, match="num_points"):
-        match_batch(model, out, batch, LossConfig())
+        model.forward_batch(batch)
+    raster_only = build_mapper(small_config("det", num_points=10, proposals="none"), 0)
+    out = raster_only.forward_batch(batch)[-1]
+    with pytest.raises(DataError, match="num_points"):
+        match_batch(raster_only, out, batch, LossConfig())

@@ -171,15 +171,24 @@ def test_eval_export_plot(workspace: Path, run_a: Path, capsys) -> None:
     capsys.readouterr()
     assert main(["eval", "mapper", str(run_a), "--data", data, "--json", "--samples", "4"]) == 0
     report = json.loads(capsys.readouterr().out)
-    for key in ("mAP", "AP", "nll", "oracle_nll", "kl_to_truth", "coverage", "energy_score"):
+    for key in ("mAP", "AP", "nll", "cov_only_nll", "ks", "coverage", "energy_score", "floors"):
         assert key in report
     assert 0.0 <= report["mAP"] <= 1.0
     assert set(report["AP"]["divider"]) == {"0.5", "1", "1.5"}
     assert set(report["coverage"]) == {"50", "90", "99"}
     assert all(0.0 <= v <= 1.0 for v in report["coverage"].values())
-    # The truth is N(obs, 0.2² I): its NLL is finite, and a trained-for-4-steps mapper is worse.
-    assert np.isfinite(report["oracle_nll"]) and report["kl_to_truth"] > 0
-    assert report["nll_observed"] > report["oracle_nll"]
+    assert 0.0 <= report["ks"] <= 1.0
+    # The truth is N(obs, 0.2² I): the full, diagonal and rank-3 floors coincide, and a
+    # trained-for-4-steps mapper's covariance at the observation's mean is worse than it.
+    floors = report["floors"]
+    assert floors["full"] == pytest.approx(floors["diagonal"], abs=1e-6)
+    assert floors["lrpd_rank3"] == pytest.approx(floors["full"], abs=1e-3)
+    assert report["cov_only_nll"] > floors["full"]
+    assert report["kl_to_observation_law"] > 0
+    # The observation's reference rows: every element observed with score 1.
+    obs = report["observation"]
+    assert obs["mAP"] > 0.5 and obs["num_elements"] > 0
+    assert obs["densities"]["true"]["nll"] == pytest.approx(floors["full"], rel=0.05)
 
     pred = workspace / "pred"
     assert main(["export", "mapper", str(run_a), "--data", data, "--out", str(pred)]) == 0

@@ -239,8 +239,18 @@ class MapperMap(MapEstimator):
             raise ConfigError("the mapper map estimator needs the corrupted observation")
         torch = self._torch
         raster = rasterize(obs, self.bev, self.resolution).astype(np.float32) / np.float32(255.0)
+        proposals = None
+        if self.model.uses_proposals:
+            from simbench.models.mapper.model import Proposals
+
+            proposals = Proposals(
+                classes=torch.from_numpy(np.asarray(obs.classes, np.int64)[None]),
+                points=torch.from_numpy(np.asarray(obs.points, np.float32)[None]),
+                visible=torch.from_numpy(np.asarray(obs.visible, bool)[None]),
+                mask=torch.ones((1, len(obs.classes)), dtype=torch.bool),
+            )
         with torch.inference_mode():
-            out = self.model(torch.from_numpy(raster[None]))[-1]
+            out = self.model(torch.from_numpy(raster[None]), proposals)[-1]
             dist = self.model.distribution(out, self.kappa)
             scores = out.logits[0].sigmoid()
             best, cls = scores.max(-1)

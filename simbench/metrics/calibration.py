@@ -11,9 +11,15 @@ metres; coverage as a fraction in [0, 1]. Elements are the leading dims ``...`` 
   ``iid-laplace`` Σ is the moment-matched covariance, so it is only an approximation.
 - Energy score from samples: ES = E‖X − y‖ − ½ E‖X − X′‖ (a proper scoring rule; lower is
   better), with the unbiased all-pairs estimate of the second term.
-- KL(N_true ‖ N_pred) when the true Gaussian of the corruptor is known (Σ_true dense or its
-  Cholesky factor), and the oracle NLL −log N(target; μ_true, Σ_true), the floor that no
-  predicted distribution can beat on average (Gibbs' inequality).
+- Mahalanobis KS: the Kolmogorov–Smirnov statistic of the targets' squared Mahalanobis
+  distances against χ²(2N) (0 for a calibrated Gaussian; it sees the whole distribution of
+  the residuals, not three quantiles).
+- KL(N_true ‖ N_pred) when a true Gaussian is known (Σ_true dense or its Cholesky factor), and
+  the NLL of a target under that Gaussian. In simbench the corruptor's N(obs, Σ_true) is the
+  law of the *observation* given the GT, not the posterior of the GT: its NLL is a reference
+  row, not a floor (a mapper that knows road shapes can beat it), and a KL against it
+  rewards a covariance that absorbs mean errors, so it is no score for a mapper
+  (`simbench.models.mapper.evaluate`).
 
 Pure functions return per-element tensors; the accumulator classes (``update`` / ``compute``
 / ``reset``) aggregate over a dataset and return plain floats.
@@ -261,6 +267,38 @@ class EnergyScore(_MeanMetric):
 
     def compute(self) -> dict[str, float]:
         return {"energy_score": self._mean()}
+
+
+class MahalanobisKS(Metric):
+    """KS statistic of squared Mahalanobis distances against χ²(2N): {"ks": in [0, 1]}."""
+
+    def reset(self) -> None:
+        self.values: list[torch.Tensor] = []
+        self.dim = 0
+
+    def update(
+        self,
+        dist: PolylineDistribution,
+        target: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        d2 = _select(dist.mahalanobis_sq(target).detach(), mask, "MahalanobisKS.update")
+        if self.dim and dist.dim != self.dim:
+            raise ConfigError(f"MahalanobisKS: dimension {dist.dim} after {self.dim}")
+        self.dim = dist.dim
+        self.values.append(d2.double().cpu())
+
+    def compute(self) -> dict[str, float]:
+        values = torch.cat(self.values) if self.values else torch.zeros(0)
+        self._require(values.numel())
+        return {"ks": mahalanobis_ks(values, self.dim)}
+
+
+def mahalanobis_ks(d2: torch.Tensor, dim: int) -> float:
+    """sup |F̂(t) − F_χ²(dim)(t)| over the values d2 (k,)."""
+    from scipy.stats import kstest
+
+    return float(kstest(d2.double().numpy(), chi2(df=dim).cdf).statistic)
 
 
 class GaussianKL(_MeanMetric):

@@ -98,20 +98,41 @@ def _eval(args: argparse.Namespace) -> int:
     report = evaluate_mapper(
         model, config, dataset, args.batch_size, args.samples, args.seed, args.device
     )
+    if args.reference:
+        from simbench.models.mapper.observation_reference import evaluate_observation
+
+        rank = config.model.rank if config.model.head == "lrpd" else 6
+        report["observation"] = evaluate_observation(
+            dataset, rank=rank, samples=min(args.samples, 16), seed=args.seed
+        )
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
         return 0
+    _print_report(report)
+    return 0
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"
+
+
+def _print_report(report: dict) -> None:
     print(f"head {report['head']}: mAP {report['mAP']:.4f} over {report['num_frames']} frames")
     for name, per_thr in report["AP"].items():
         cells = " ".join(f"{t}:{'-' if v is None else f'{v:.3f}'}" for t, v in per_thr.items())
         print(f"  AP {name:13s} {cells}")
-    for key in ("nll", "nll_observed", "oracle_nll", "kl_to_truth", "energy_score"):
-        value = report[key]
-        print(f"  {key:13s} {'-' if value is None else f'{value:.4f}'}")
+    for key in ("nll", "nll_observed", "cov_only_nll", "ks", "energy_score", "mean_error_to_noise"):
+        print(f"  {key:19s} {_fmt(report[key])}")
     if report["coverage"] is not None:
         cov = " ".join(f"{k}%:{v:.3f}" for k, v in report["coverage"].items())
-        print(f"  coverage      {cov}")
-    return 0
+        print(f"  coverage            {cov}")
+    for family, value in (report.get("floors") or {}).items():
+        print(f"  floor ({family}) {_fmt(value)}")
+    obs = report.get("observation")
+    if obs is not None:
+        print(f"observation (score 1, as a det prediction): mAP {obs['mAP']:.4f}")
+        for name, dens in (obs["densities"] or {}).items():
+            print(f"  N(obs, {name} Σ_true): NLL {_fmt(dens['nll'])}, KS {_fmt(dens['ks'])}")
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -196,6 +217,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--batch-size", type=int_at_least(1, 4096), default=8)
         p.add_argument(
             "--samples", type=int_at_least(1, 4096), default=32, help="draws for the energy score"
+        )
+        p.add_argument(
+            "--no-reference",
+            dest="reference",
+            action="store_false",
+            help="leave out the observation's reference rows (the sensor as a mapper)",
         )
         p.add_argument("--device", type=torch_device, default="cpu")
         add_seed(p)

@@ -38,7 +38,7 @@ from simbench.errors import ConfigError, DataError, InputFileError
 from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.models.mapper.config import MapperConfig, ModelConfig, mapper_config_from_dict
 from simbench.models.mapper.losses import mapper_loss
-from simbench.models.mapper.model import Mapper, count_parameters
+from simbench.models.mapper.model import Mapper, Proposals, count_parameters
 from simbench.train.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
@@ -74,6 +74,23 @@ def build_mapper(cfg: ModelConfig, seed: int) -> Mapper:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return Mapper(cfg)
+
+
+def mapper_proposals(model: Mapper, batch: dict) -> Proposals | None:
+    """The observation proposals of `batch` when `model` uses them, else None."""
+    return Proposals.from_batch(batch) if model.uses_proposals else None
+
+
+def clip_gradients(model: Mapper, clip: float, clip_uncertainty: float) -> torch.Tensor:
+    """Clip the gradient norm: one clip for everything, or (clip_uncertainty > 0) a separate
+    one for the uncertainty head. Returns the total norm before clipping."""
+    if clip_uncertainty <= 0:
+        return torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    unc = {id(p) for p in model.uncertainty_parameters()}
+    rest = [p for p in model.parameters() if id(p) not in unc]
+    a = torch.nn.utils.clip_grad_norm_(rest, clip)
+    b = torch.nn.utils.clip_grad_norm_(model.uncertainty_parameters(), clip_uncertainty)
+    return torch.sqrt(a**2 + b**2)
 
 
 def parameter_groups(model: Mapper) -> tuple[list[str], list[str]]:
@@ -378,7 +395,7 @@ def _loop(
             kappa = kappa_at(step / steps_per_epoch, cfg)
             for group in optim.param_groups:
                 group["lr"] = lr
-            outputs = net(batch["raster"])
+            outputs = net(batch["raster"], mapper_proposals(model, batch))
             terms = mapper_loss(model, outputs, batch, cfg.loss, kappa)
             # Hungarian matching pairs min(Q, K) elements per frame: the loss's normaliser.
             matched = int(batch["gt_mask"].sum(-1).clamp(max=model.cfg.num_queries).sum())
@@ -389,7 +406,7 @@ def _loop(
                 )
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+            grad_norm = clip_gradients(model, t.grad_clip, t.grad_clip_uncertainty)
             optim.step()
             step += 1
             toc = time.perf_counter()
@@ -500,10 +517,12 @@ def load_mapper_run(run: str | Path, device: str = "cpu") -> tuple[Mapper, Mappe
 __all__ = [
     "RunSpec",
     "build_mapper",
+    "clip_gradients",
     "epoch_order",
     "kappa_at",
     "load_mapper_run",
     "lr_at",
+    "mapper_proposals",
     "open_datasets",
     "parameter_groups",
     "train_mapper",

@@ -50,6 +50,8 @@ class PolylineDistribution(ABC):
     name: ClassVar[str]
     #: Floor that ``from_raw`` adds to variances (m²) or scales (m) unless given `floor`.
     default_floor: ClassVar[float] = 0.0
+    #: What the floor bounds: "variance" (m², iid-gauss and lrpd) or "scale" (m, the others).
+    floor_unit: ClassVar[str] = "scale"
     mean: torch.Tensor
 
     # ------------------------------------------------------------------ shape helpers

@@ -30,6 +30,7 @@ class IIDGauss(PolylineDistribution):
 
     name: ClassVar[str] = "iid-gauss"
     default_floor: ClassVar[float] = VAR_FLOOR
+    floor_unit: ClassVar[str] = "variance"
     mean: torch.Tensor
     var: torch.Tensor
     validate: bool = True

@@ -50,6 +50,7 @@ class LRPDGauss(PolylineDistribution):
 
     name: ClassVar[str] = "lrpd"
     default_floor: ClassVar[float] = VAR_FLOOR
+    floor_unit: ClassVar[str] = "variance"
     mean: torch.Tensor
     diag: torch.Tensor
     factor: torch.Tensor

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from simbench.config import check_range, from_dict, load_toml
+from simbench.config import check_choice, check_range, from_dict, load_toml
 from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
 
@@ -28,6 +28,16 @@ class ModelConfig:
     encoder_channels: output channels of the stride-2 stages (3 stages give 1/8 resolution).
     d_model / num_heads / num_layers / dim_feedforward / dropout: the transformer decoder.
     norm: "group" or "batch" normalisation in the encoder.
+    proposals: "observation" seeds one query per observed element (its class, its points as
+        the query's reference points: a two-stage design whose first stage is the sensor's
+        own vector output) and leaves the remaining queries learned, for missed elements;
+        "none" is MapTR's design, every query learned and the raster the only input.
+    min_std: the physical floor of every head's per-coordinate spread, metres: variances are
+        at least min_std² (iid-gauss, lrpd), scales at least min_std (iid-laplace, blockdiag,
+        full). Set it to the white noise σ of the data (0.03 m in the built-in scenarios): a
+        covariance may not claim a precision the sensor never had.
+    factor_bound: |L_ij| <= factor_bound metres for lrpd (L = b·tanh(raw / b)), so the
+        low-rank part cannot grow without bound to explain mean errors.
     bev: the metric range the raster covers; point means are produced in it.
     """
 
@@ -46,6 +56,9 @@ class ModelConfig:
     dim_feedforward: int = 128
     dropout: float = 0.0
     norm: Literal["group", "batch"] = "group"
+    proposals: Literal["observation", "none"] = "observation"
+    min_std: float = 0.03
+    factor_bound: float = 5.0
     bev: BevRange = field(default_factory=BevRange)
 
     def __post_init__(self) -> None:
@@ -76,6 +89,10 @@ class ModelConfig:
         check_range("model.num_layers", self.num_layers, 1, 32)
         check_range("model.dim_feedforward", self.dim_feedforward, 1, 65536)
         check_range("model.dropout", self.dropout, 0.0, 1.0, hi_open=True)
+        check_choice("model.norm", self.norm, ("group", "batch"))
+        check_choice("model.proposals", self.proposals, ("observation", "none"))
+        check_range("model.min_std", self.min_std, 1e-4, 10.0)
+        check_range("model.factor_bound", self.factor_bound, 1e-3, 1e3)
         # Resolve the head name now so a typo fails at load time, naming the known heads.
         from simbench.models.mapper.heads import head_class
 
@@ -94,6 +111,13 @@ class LossConfig:
     points_weight: weight of MapTR's L1 point loss on normalised coordinates: det's regression
         loss, and for the probabilistic heads the anchor of the mean (0 for pure NLL).
     direction_weight: MapTR's direction loss (1 - cosine between consecutive-point directions).
+    nll_gradient: where the NLL's gradient may flow. "faithful" (the default; Stirn & Knowles
+        2023): only into the uncertainty head, at a stop-gradient mean and trunk, so the means
+        are trained by the point and direction losses alone and a covariance cannot absorb
+        mean errors; "detach_mean": into the head and the trunk but not the mean; "full": the
+        plain NLL, into everything.
+    beta_nll: β of β-NLL (Seitzer et al. 2022): each element's NLL is weighted by the
+        stop-gradient geometric mean of its marginal variances to the power β (0 = plain).
     """
 
     focal_alpha: float = 0.25
@@ -104,8 +128,12 @@ class LossConfig:
     nll_weight: float = 1.0
     points_weight: float = 5.0
     direction_weight: float = 0.005
+    nll_gradient: Literal["faithful", "detach_mean", "full"] = "faithful"
+    beta_nll: float = 0.0
 
     def __post_init__(self) -> None:
+        check_choice("loss.nll_gradient", self.nll_gradient, ("faithful", "detach_mean", "full"))
+        check_range("loss.beta_nll", self.beta_nll, 0.0, 1.0)
         check_range("loss.focal_alpha", self.focal_alpha, 0.0, 1.0)
         check_range("loss.focal_gamma", self.focal_gamma, 0.0, 10.0)
         for name in (
@@ -129,7 +157,9 @@ class TrainConfig:
     kappa_warmup_epochs: epochs with kappa = 0 (diagonal only), then a linear ramp to 1 over
     kappa_ramp_epochs. checkpoint_every: steps between checkpoints (0 = at epoch ends only);
     keep_checkpoints: how many recent checkpoints to keep. num_threads: torch intra-op threads
-    (0 = leave torch's default).
+    (0 = leave torch's default). grad_clip_uncertainty: a separate max gradient norm for the
+    uncertainty head's parameters (0 = one clip shared with the rest), so that the NLL's large
+    gradients cannot scale away the mean's.
     """
 
     epochs: int = 30
@@ -140,8 +170,9 @@ class TrainConfig:
     warmup_steps: int = 100
     min_lr_ratio: float = 0.01
     grad_clip: float = 35.0
-    kappa_warmup_epochs: float = 5.0
-    kappa_ramp_epochs: float = 5.0
+    grad_clip_uncertainty: float = 35.0
+    kappa_warmup_epochs: float = 0.0
+    kappa_ramp_epochs: float = 0.0
     checkpoint_every: int = 0
     keep_checkpoints: int = 2
     num_workers: int = 0
@@ -156,6 +187,7 @@ class TrainConfig:
         check_range("train.warmup_steps", self.warmup_steps, 0, 10_000_000)
         check_range("train.min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
         check_range("train.grad_clip", self.grad_clip, 0.0, 1e6, lo_open=True)
+        check_range("train.grad_clip_uncertainty", self.grad_clip_uncertainty, 0.0, 1e6)
         check_range("train.kappa_warmup_epochs", self.kappa_warmup_epochs, 0.0, 1e5)
         check_range("train.kappa_ramp_epochs", self.kappa_ramp_epochs, 0.0, 1e5)
         check_range("train.checkpoint_every", self.checkpoint_every, 0, 100_000_000)

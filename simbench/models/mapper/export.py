@@ -7,8 +7,9 @@ Every shard has, for its F keyframes and all Q queries of the mapper:
 - ``frame_id`` (F,) str, "<scene>-<step>";
 - ``scores`` (F, Q, C) float32, per-class sigmoid confidences c;
 - ``mean`` (F, Q, N, 2) float32, metres, ego frame;
-- ``raw`` (F, Q, P) float32, the uncertainty head's raw parameters (mean first), so
-  ``HEADS.get(head).from_raw(raw, 2N, rank=R, kappa=kappa)`` rebuilds each distribution;
+- ``raw`` (F, Q, P) float32, the uncertainty head's raw parameters (mean first, lrpd's factor
+  after its bound), so ``HEADS.get(head).from_raw(raw, 2N, rank=R, kappa=kappa, floor=floor)``
+  with the manifest's ``floor`` rebuilds each distribution;
 - ``features`` (F, Q, N, 4 + 2R) float32, [μx, μy, σ²x, σ²y, l_x (R), l_y (R)] per point.
 
 The manifest records the head, N, R, kappa, the source dataset's manifest and shard
@@ -28,6 +29,7 @@ from simbench.data.manifest import MANIFEST_NAME, shard_name
 from simbench.data.reader import Dataset
 from simbench.errors import InputFileError
 from simbench.io import atomic_savez, atomic_write_json
+from simbench.models.mapper.heads import bounded_extra, head_floor
 from simbench.models.mapper.model import Mapper
 from simbench.models.mapper.predict import iterate_outputs
 
@@ -67,7 +69,7 @@ def export_predictions(
             dist = model.distribution(o, kappa)
             parts["scores"].append(o.logits.sigmoid().numpy())
             parts["mean"].append(o.points.numpy())
-            parts["raw"].append(torch.cat([o.mean, o.extra], -1).numpy())
+            parts["raw"].append(torch.cat([o.mean, bounded_extra(cfg, o.extra)], -1).numpy())
             parts["features"].append(dist.features(cfg.rank).detach().numpy())
             ids.extend(batch["frame_id"])
         arrays = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items() if v}
@@ -93,6 +95,7 @@ def export_predictions(
         "num_classes": cfg.num_classes,
         "num_queries": cfg.num_queries,
         "kappa": kappa,
+        "floor": head_floor(cfg.head, cfg.min_std),
         "mapper": run_info,
         "dataset": {
             "path": str(dataset.root),

@@ -38,16 +38,58 @@ def num_extra(name: str, num_points: int, rank: int) -> int:
 
 
 def distribution(
-    name: str, mean: torch.Tensor, extra: torch.Tensor, rank: int, kappa: float = 1.0
+    name: str,
+    mean: torch.Tensor,
+    extra: torch.Tensor,
+    rank: int,
+    kappa: float = 1.0,
+    *,
+    min_std: float | None = None,
+    factor_bound: float | None = None,
 ) -> Any:
     """The head's distribution over flattened polylines.
 
     mean: (..., 2N) metres; extra: (..., num_extra) raw parameters; kappa scales the low-rank
-    part (lrpd's curriculum; other heads ignore it).
+    part (lrpd's curriculum; other heads ignore it). min_std (m): the floor of every
+    coordinate's spread — min_std² on variances, min_std on scales — (None: the head's
+    default floor). factor_bound (m): lrpd's L = b·tanh(raw / b) (None: L unbounded).
     """
     cls = head_class(name)
+    dim = mean.shape[-1]
+    if factor_bound is not None:
+        extra = bound_factor(name, extra, dim, factor_bound)
+    floor = None if min_std is None else head_floor(name, min_std)
     raw = torch.cat([mean, extra], dim=-1)
-    return cls.from_raw(raw, mean.shape[-1], rank=rank, kappa=kappa)
+    return cls.from_raw(raw, dim, rank=rank, kappa=kappa, floor=floor)
 
 
-__all__ = ["distribution", "head_class", "head_names", "num_extra", "num_raw"]
+def head_floor(name: str, min_std: float) -> float:
+    """The `floor` of head `name` for a minimum spread of min_std metres per coordinate:
+    min_std² for heads whose floor bounds variances, min_std for those bounding scales."""
+    unit = getattr(head_class(name), "floor_unit", "scale")
+    return float(min_std) ** 2 if unit == "variance" else float(min_std)
+
+
+def bound_factor(name: str, extra: torch.Tensor, dim: int, bound: float) -> torch.Tensor:
+    """lrpd's raw extra with its factor L mapped to b·tanh(L / b) (other heads unchanged)."""
+    if name != "lrpd":
+        return extra
+    b = float(bound)
+    return torch.cat([extra[..., :dim], b * torch.tanh(extra[..., dim:] / b)], dim=-1)
+
+
+def bounded_extra(cfg: Any, extra: torch.Tensor) -> torch.Tensor:
+    """`bound_factor` with a mapper `ModelConfig`'s head and bound."""
+    return bound_factor(cfg.head, extra, 2 * cfg.num_points, cfg.factor_bound)
+
+
+__all__ = [
+    "bound_factor",
+    "bounded_extra",
+    "distribution",
+    "head_class",
+    "head_floor",
+    "head_names",
+    "num_extra",
+    "num_raw",
+]

@@ -6,7 +6,11 @@ Per decoder layer (the last one and, as auxiliary losses, the earlier ones):
   targeting their GT class, the rest "no object" (all classes off), divided by the number
   of GT elements;
 - **negative log-likelihood** (probabilistic heads): the head's NLL of the GT polyline in the
-  matched ordering (metres), per coordinate;
+  matched ordering (metres), per coordinate. ``loss.nll_gradient`` says where its gradient
+  flows: "faithful" (default) trains only the uncertainty head, at a stop-gradient mean and
+  trunk — a covariance cannot then explain mean errors away, and the means train exactly as
+  det's do —, "detach_mean" also the trunk, "full" everything (the plain NLL);
+  ``loss.beta_nll`` > 0 weights each element by its stop-gradient variance^β (β-NLL);
 - **points**: MapTR's L1 on normalised point coordinates, weighted by `points_weight`: the
   regression loss of ``det`` and, for the other heads, the anchor of the mean (the NLL's pull
   on the mean fades as the variance grows, and an LRPD factor can explain a mean offset as
@@ -24,7 +28,6 @@ import torch.nn.functional as F
 
 from simbench.errors import DataError
 from simbench.models.mapper.config import LossConfig
-from simbench.models.mapper.heads import distribution
 from simbench.models.mapper.matching import Match, gt_orderings, hungarian_match
 from simbench.models.mapper.model import Mapper, MapperOutput
 
@@ -125,16 +128,32 @@ def layer_loss(
     total = cfg.class_weight * cls + cfg.points_weight * pts + cfg.direction_weight * dirl
     nll = zero
     if model.cfg.head != "det":
-        dist = distribution(
-            model.cfg.head,
-            out.mean[mt.batch, mt.query],
-            out.extra[mt.batch, mt.query],
-            model.cfg.rank,
-            kappa,
-        )
-        nll = -dist.log_prob(mt.target.flatten(-2)).mean() / (2 * model.cfg.num_points)
+        nll = matched_nll(model, out, mt, cfg, kappa)
         total = total + cfg.nll_weight * nll
     return {"total": total, "cls": cls, "pts": pts, "nll": nll, "dir": dirl}
+
+
+def matched_nll(
+    model: Mapper, out: MapperOutput, mt: MatchedTargets, cfg: LossConfig, kappa: float
+) -> torch.Tensor:
+    """The head's mean NLL per coordinate over the matched pairs, with the gradient routing
+    of ``cfg.nll_gradient`` and the β-NLL weighting of ``cfg.beta_nll``."""
+    mean = out.mean[mt.batch, mt.query]
+    extra = out.extra[mt.batch, mt.query]
+    if cfg.nll_gradient != "full":
+        mean = mean.detach()
+    if cfg.nll_gradient == "faithful":
+        if out.features is None:
+            raise DataError("the faithful NLL needs the decoder features of the output")
+        feats = out.features[mt.batch, mt.query].detach()
+        extra = model.uncertainty_raw(feats[None], out.points_norm[mt.batch, mt.query][None])[0]
+    dist = model.density(mean, extra, kappa)
+    per_element = -dist.log_prob(mt.target.flatten(-2))
+    if cfg.beta_nll > 0:
+        # Geometric mean of the marginal variances, per element, as a stop-gradient weight.
+        var = dist.marginals().diagonal(dim1=-2, dim2=-1).detach()
+        per_element = per_element * var.log().mean((-2, -1)).mul(cfg.beta_nll).exp()
+    return per_element.mean() / (2 * model.cfg.num_points)
 
 
 def mapper_loss(
@@ -156,5 +175,6 @@ __all__ = [
     "layer_loss",
     "mapper_loss",
     "match_batch",
+    "matched_nll",
     "sigmoid_focal_loss",
 ]

@@ -6,6 +6,15 @@ Architecture:
   stages for a 1/8 feature map and a 1x1 projection to `d_model`.
 - **Hierarchical queries** (MapTR): query_ij = inst_i + pt_j for instance i and point j, both
   a content and a positional part; every point query carries a reference point in the BEV.
+- **Proposals from the sensor** (``model.proposals = "observation"``, two-stage queries as in
+  MapTRv2/Deformable DETR, whose first stage here is the sensor's own vector output): query
+  slot m < M is seeded by observed element m — its content from an embedding of the element's
+  class, points and visibility, its reference points at the observed points, its class
+  logits offset towards the observed class — and the other slots keep their learned queries
+  (for elements the sensor missed). With zero refinement at initialisation the mapper starts
+  as the observation itself and learns what to change; without proposals (``"none"``, MapTR's
+  design) it must rediscover every element from the raster, which the small CPU models do
+  not manage (docs/mapping.md).
 - **Decoder** (MapTRv2's decoupled self-attention, MapTR's deformable cross-attention at one
   scale): per layer, self-attention across instances (per point index), self-attention
   across the points of an instance, cross-attention that samples the BEV feature map around
@@ -15,8 +24,9 @@ Architecture:
   reference points (inverse-sigmoid offsets, detached between layers as in Deformable DETR).
 - **Heads**: class logits (sigmoid focal, no-object = all classes off) on the instance's pooled
   point features; point means = the final reference points mapped to metres; the uncertainty
-  head's raw parameters from the instance's point features (each point contributes through a
-  small per-point projection, so per-point scales and low-rank factors can both be local).
+  head's raw parameters from the instance's point features and the (stop-gradient) positions
+  of its points — the noise grows with range — (each point contributes through a small
+  per-point projection, so per-point scales and low-rank factors can both be local).
 """
 
 from __future__ import annotations
@@ -34,6 +44,35 @@ from simbench.models.mapper.config import ModelConfig
 from simbench.models.mapper.heads import distribution, num_extra
 
 _UNC_POINT_CHANNELS = 8  # per-point channels fed to the uncertainty head
+_CLASS_PRIOR = 5.0  # initial logit offset of a proposal's observed class (focal prior -4.6)
+
+
+@dataclass
+class Proposals:
+    """Observed elements that seed the first query slots (the sensor's vector output).
+
+    classes: (B, M) int64 observed class, −1 where padded.
+    points: (B, M, N, 2) float, metres, ego frame.
+    visible: (B, M, N) bool, the points the sensor saw.
+    mask: (B, M) bool, True for real elements.
+    """
+
+    classes: torch.Tensor
+    points: torch.Tensor
+    visible: torch.Tensor
+    mask: torch.Tensor
+
+    @classmethod
+    def from_batch(cls, batch: dict) -> Proposals:
+        """The proposals of a `collate_keyframes` batch (its ``obs_*`` entries)."""
+        return cls(
+            batch["obs_classes"], batch["obs_points"], batch["obs_visible"], batch["obs_mask"]
+        )
+
+    def to(self, device: torch.device | str) -> Proposals:
+        return Proposals(
+            *(t.to(device) for t in (self.classes, self.points, self.visible, self.mask))
+        )
 
 
 @dataclass
@@ -44,12 +83,15 @@ class MapperOutput:
     points_norm: (B, Q, N, 2) point means normalised to [0, 1] over the BEV range (x, y).
     points: (B, Q, N, 2) point means, metres, ego frame.
     extra: (B, Q, E) the uncertainty head's raw parameters besides the mean.
+    features: (B, Q, N, d) the decoder's point features the heads read (None once detached
+        from the model, e.g. after `iterate_outputs`).
     """
 
     logits: torch.Tensor
     points_norm: torch.Tensor
     points: torch.Tensor
     extra: torch.Tensor
+    features: torch.Tensor | None = None
 
     @property
     def mean(self) -> torch.Tensor:
@@ -248,9 +290,14 @@ class Mapper(nn.Module):
             nn.init.zeros_(mlp[-1].bias)
         self.cls_head = nn.Linear(d, cfg.num_classes)
         nn.init.constant_(self.cls_head.bias, -math.log((1 - 0.01) / 0.01))  # focal prior
+        if cfg.proposals == "observation":
+            c = cfg.num_classes
+            self.prop_inst = _mlp(c + 3 * n, d, d)
+            self.prop_point = _mlp(3, d, d)
+            self.prop_class = nn.Parameter(torch.full((c,), _CLASS_PRIOR))
         self.n_extra = num_extra(cfg.head, n, cfg.rank)
         if self.n_extra > 0:
-            self.unc_point = nn.Linear(d, _UNC_POINT_CHANNELS)
+            self.unc_point = nn.Linear(d + 2, _UNC_POINT_CHANNELS)
             self.unc_head = _mlp(n * _UNC_POINT_CHANNELS + d, d, self.n_extra)
             # Start near zero raw parameters (unit scales, no low-rank part).
             nn.init.normal_(self.unc_head[-1].weight, std=1e-3)
@@ -270,7 +317,28 @@ class Mapper(nn.Module):
         """Metres (..., 2) -> coordinates normalised by the BEV range."""
         return (points - self.bev_lo.to(points.device)) / self.bev_size.to(points.device)
 
-    def forward(self, raster: torch.Tensor) -> list[MapperOutput]:
+    @property
+    def uses_proposals(self) -> bool:
+        return self.cfg.proposals == "observation"
+
+    def forward_batch(self, batch: dict) -> list[MapperOutput]:
+        """`forward` on a `collate_keyframes` batch: its raster and, when this mapper uses
+        them, its observation proposals (on the raster's device)."""
+        raster = batch["raster"]
+        props = Proposals.from_batch(batch).to(raster.device) if self.uses_proposals else None
+        return self(raster, props)
+
+    def uncertainty_parameters(self) -> list[nn.Parameter]:
+        """The parameters of the uncertainty head (empty for det)."""
+        if self.n_extra == 0:
+            return []
+        return [*self.unc_point.parameters(), *self.unc_head.parameters()]
+
+    def forward(
+        self, raster: torch.Tensor, proposals: Proposals | None = None
+    ) -> list[MapperOutput]:
+        """raster (B, C_in, H, W); proposals: the observed elements (required when the config
+        says ``proposals = "observation"``, ignored otherwise)."""
         if raster.ndim != 4 or raster.shape[1] != self.cfg.in_channels:
             raise DataError(
                 f"mapper expects rasters (B, {self.cfg.in_channels}, H, W), got "
@@ -281,28 +349,88 @@ class Mapper(nn.Module):
         x = (self.inst_content[:, None] + self.pt_content[None]).expand(b, -1, -1, -1)
         ref_logit = self.inst_ref[:, None] + self.pt_ref[None]  # (Q, N, 2), inverse-sigmoid space
         ref = torch.sigmoid(ref_logit).expand(b, -1, -1, -1)
+        class_prior = None
+        if self.uses_proposals:
+            if proposals is None:
+                raise DataError(
+                    "this mapper seeds its queries from the observation: pass proposals"
+                )
+            x, ref, class_prior = self._seed(x, ref, proposals)
         outputs = []
         for layer, update in zip(self.layers, self.ref_update):
             pos = self.query_pos(sine_embed(ref, self.cfg.d_model))
             x = layer(x, pos, ref, fmap)
             new_ref = torch.sigmoid(_inverse_sigmoid(ref) + update(x))
-            outputs.append(self._heads(x, new_ref))
+            outputs.append(self._heads(x, new_ref, class_prior))
             ref = new_ref.detach()
         return outputs
 
-    def _heads(self, x: torch.Tensor, points_norm: torch.Tensor) -> MapperOutput:
+    def _seed(
+        self, x: torch.Tensor, ref: torch.Tensor, prop: Proposals
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Replace the first min(M, Q) query slots of every frame by its observed elements.
+
+        Returns the queries (B, Q, N, d), reference points (B, Q, N, 2) and class-logit offsets
+        (B, Q, C). Observed elements beyond Q are dropped (Q should cover the densest frame).
+        """
+        b, q, n, _ = x.shape
+        m = min(prop.classes.shape[1], q)
+        if m == 0:
+            return x, ref, x.new_zeros(b, q, self.cfg.num_classes)
+        if prop.points.shape[2] != n:
+            raise DataError(
+                f"the observation has {prop.points.shape[2]} points per element but the mapper "
+                f"predicts {n} (model.num_points)"
+            )
+        mask = prop.mask[:, :m]
+        onehot = F.one_hot(prop.classes[:, :m].clamp_min(0), self.cfg.num_classes).to(x.dtype)
+        onehot = onehot * mask[..., None]
+        pts = self.to_normalised(prop.points[:, :m].to(x.dtype)).clamp(1e-3, 1 - 1e-3)
+        vis = prop.visible[:, :m].to(x.dtype)[..., None]
+        per_point = torch.cat([pts, vis], dim=-1)  # (B, m, N, 3)
+        inst = self.prop_inst(torch.cat([onehot, per_point.flatten(2)], dim=-1))
+        seeded = inst[:, :, None] + self.prop_point(per_point) + self.pt_content
+        sel = mask[..., None, None]
+        x = torch.cat([torch.where(sel, seeded, x[:, :m]), x[:, m:]], dim=1)
+        ref = torch.cat([torch.where(sel, pts, ref[:, :m]), ref[:, m:]], dim=1)
+        prior = x.new_zeros(b, q, self.cfg.num_classes)
+        prior[:, :m] = onehot * self.prop_class
+        return x, ref, prior
+
+    def _heads(
+        self, x: torch.Tensor, points_norm: torch.Tensor, class_prior: torch.Tensor | None
+    ) -> MapperOutput:
         pooled = x.mean(dim=2)
         logits = self.cls_head(pooled)
-        if self.n_extra > 0:
-            per_point = self.unc_point(x).flatten(2)
-            extra = self.unc_head(torch.cat([per_point, pooled], dim=-1))
-        else:
-            extra = x.new_zeros(*x.shape[:2], 0)
-        return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra)
+        if class_prior is not None:
+            logits = logits + class_prior
+        extra = self.uncertainty_raw(x, points_norm)
+        return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra, x)
+
+    def uncertainty_raw(self, x: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
+        """The uncertainty head's raw parameters (B, Q, E) from point features x (B, Q, N, d)
+        and the normalised point means (B, Q, N, 2), read at a stop-gradient position."""
+        if self.n_extra == 0:
+            return x.new_zeros(*x.shape[:2], 0)
+        per_point = self.unc_point(torch.cat([x, points_norm.detach()], dim=-1)).flatten(2)
+        return self.unc_head(torch.cat([per_point, x.mean(dim=2)], dim=-1))
 
     def distribution(self, out: MapperOutput, kappa: float = 1.0):
         """The uncertainty head's distribution over each query's flattened polyline (2N)."""
-        return distribution(self.cfg.head, out.mean, out.extra, self.cfg.rank, kappa)
+        return self.density(out.mean, out.extra, kappa)
+
+    def density(self, mean: torch.Tensor, extra: torch.Tensor, kappa: float = 1.0):
+        """The head's distribution for means (..., 2N) m and raw parameters (..., E), with
+        this mapper's floor and factor bound."""
+        return distribution(
+            self.cfg.head,
+            mean,
+            extra,
+            self.cfg.rank,
+            kappa,
+            min_std=self.cfg.min_std,
+            factor_bound=self.cfg.factor_bound,
+        )
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -315,6 +443,7 @@ __all__ = [
     "Mapper",
     "MapperOutput",
     "PointSamplingAttention",
+    "Proposals",
     "count_parameters",
     "sine_embed",
 ]

@@ -48,8 +48,8 @@ def iterate_outputs(
         batch = collate_keyframes(
             [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
         )
-        raster = batch["raster"].to(device)
-        out = model(raster)[-1]
+        moved = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        out = model.forward_batch(moved)[-1]
         yield (
             batch,
             MapperOutput(*(t.cpu() for t in (out.logits, out.points_norm, out.points, out.extra))),
