@@ -162,3 +162,48 @@ def test_builtin_maps_and_perturbations(dataset):
 def test_empty_map_estimate():
     est = MapEstimate.empty(20)
     assert est.mean.shape == (0, 20, 2) and est.invariant is None
+
+
+def test_lane_anchor_follows_the_lane_at_the_agent_speed():
+    from simbench.models.predictor.anchors import lane_anchor
+
+    s = np.linspace(0.0, 40.0, 20)
+    straight = np.stack([s, np.full_like(s, 0.5)], -1)  # a centerline 0.5 m to the left
+    u = np.linspace(0.0, 30.0, 20)  # then a lane bearing 30° to the left
+    bend = np.stack([40.0 + u * np.cos(0.52), 0.5 + u * np.sin(0.52)], -1)
+    lines = np.stack([straight, bend])
+    classes = np.array([3, 3])
+    path = lane_anchor(lines, classes, np.array([1.0, 0.0]), 0.0, 10.0, 30)
+    assert path is not None and path.shape == (30, 2)
+    np.testing.assert_allclose(path[9], [11.0, 0.5], atol=1e-6)  # 1 s at 10 m/s along it
+    far = lane_anchor(lines, classes, np.array([1.0, 0.0]), 0.0, 20.0, 30)
+    assert far is not None and far[-1, 1] > 5.0  # 60 m along: past the straight, into the bend
+    # the lane reversed gives the same anchor (lines are undirected); no lane, no anchor
+    rev = lane_anchor(lines[:, ::-1], classes, np.array([1.0, 0.0]), 0.0, 10.0, 30)
+    np.testing.assert_allclose(path, rev, atol=1e-6)
+    assert (
+        lane_anchor(lines + np.array([0.0, 6.0]), classes, np.array([1.0, 0.0]), 0.0, 10.0, 30)
+        is None
+    )
+    assert lane_anchor(lines, np.array([0, 2]), np.array([1.0, 0.0]), 0.0, 10.0, 30) is None
+
+
+def test_anchored_model_is_invariant_and_follows_its_anchor():
+    torch.manual_seed(0)
+    model = HiVTPredictor(_segments(lane_anchor=True, map_uncertainty="none")).double().eval()
+    inp, fut = _scene()
+    inp = _double(inp)
+    anchor = fut.double()[..., :30, :] + 0.0
+    inp = PredictorInput(
+        **{
+            **inp.__dict__,
+            "lane_anchor": anchor,
+            "lane_anchor_valid": torch.ones(anchor.shape[:2], dtype=torch.bool),
+        }
+    )
+    with torch.no_grad():
+        a = model(inp)
+        b = model(inp.transformed(0.7, (-30.0, 12.0)))
+        without = model(PredictorInput(**{**inp.__dict__, "lane_anchor": None}))
+    assert torch.allclose(a.loc, b.loc, atol=1e-4)
+    assert not torch.allclose(a.loc, without.loc, atol=1e-3)

@@ -115,13 +115,17 @@ def predictor_dataset(
 
 
 def iterate_batches(
-    ds: PredictorDataset, batch_size: int, rank: int, order: torch.Tensor | None = None
+    ds: PredictorDataset,
+    batch_size: int,
+    rank: int,
+    order: torch.Tensor | None = None,
+    anchors: bool = False,
 ) -> Iterator[PredictorBatch]:
     """Collated batches of `ds` in `order` (default: dataset order)."""
     idx = range(len(ds)) if order is None else order.tolist()
     idx = list(idx)
     for start in range(0, len(idx), batch_size):
-        yield collate_predictor([ds[i] for i in idx[start : start + batch_size]], rank)
+        yield collate_predictor([ds[i] for i in idx[start : start + batch_size]], rank, anchors)
 
 
 def _lr_factor(step: int, total: int, warmup: int) -> float:
@@ -240,7 +244,9 @@ def _train(
             order = torch.randperm(len(ds), generator=gen).tolist()
             for start in range(0, len(order), tc.batch_size):
                 local, real = ctx.shard(order[start : start + tc.batch_size])
-                batch = collate_predictor([ds[i] for i in local], cfg.model.map_rank)
+                batch = collate_predictor(
+                    [ds[i] for i in local], cfg.model.map_rank, cfg.model.lane_anchor
+                )
                 forecast = net(batch.inputs)
                 losses = prediction_loss(
                     forecast, batch.future, batch.future_valid, batch.inputs.agent_mask
@@ -353,7 +359,7 @@ def evaluate_predictor(
     with torch.inference_mode():
         for start in range(0, len(ds), batch_size):
             items = [ds[i] for i in range(start, min(len(ds), start + batch_size))]
-            batch = collate_predictor(items, cfg.model.map_rank)
+            batch = collate_predictor(items, cfg.model.map_rank, cfg.model.lane_anchor)
             inp = batch.inputs
             b, a = inp.agent_mask.shape
             out = model(inp)

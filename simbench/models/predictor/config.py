@@ -42,6 +42,8 @@ class PredictorConfig:
         agent's frame, through a two-layer MLP before the max over points).
     confidence: how the element's class confidence enters: FiLM, concatenation, or not.
     map_embed_dim: D_e, width of the map point embedding (128 in the paper).
+    lane_anchor: give each agent its lane-following path at its speed (`anchors`), read off
+        the map, which every decoder mode may follow through a learned gate.
     max_agents: agents per scene given to the model — the ego and its nearest neighbours
         with a valid current state (agent–agent attention costs O(A² T)).
     """
@@ -59,6 +61,7 @@ class PredictorConfig:
     confidence: str = "film"
     map_embed_dim: int = 128
     map_encoder: str = "pooled"
+    lane_anchor: bool = False
     dropout: float = 0.1
     max_agents: int = 32
 

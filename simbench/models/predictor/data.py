@@ -376,6 +376,22 @@ def _check_steps(root: Path, kf: Keyframe, history_steps: int, future_steps: int
         )
 
 
+def _anchors(items: Sequence[tuple[AgentSample, MapEstimate]]) -> dict[str, torch.Tensor]:
+    from simbench.models.predictor.anchors import batch_anchors
+
+    paths, valid = [], []
+    for s, m in items:
+        p, ok = batch_anchors(
+            s.history, s.history_valid, s.heading, m.mean, m.classes, s.future.shape[1]
+        )
+        paths.append(p)
+        valid.append(ok)
+    return {
+        "lane_anchor": torch.from_numpy(_pad(paths)),
+        "lane_anchor_valid": torch.from_numpy(_pad(valid, False)),
+    }
+
+
 def _invariant(m: MapEstimate) -> np.ndarray:
     if m.invariant is not None:
         return m.invariant
@@ -406,9 +422,10 @@ class PredictorBatch:
 
 
 def collate_predictor(
-    items: Sequence[tuple[AgentSample, MapEstimate]], rank: int
+    items: Sequence[tuple[AgentSample, MapEstimate]], rank: int, anchors: bool = False
 ) -> PredictorBatch:
-    """Pad agents (A) and map elements (E) to the batch maximum; low-rank rows to `rank`."""
+    """Pad agents (A) and map elements (E) to the batch maximum; low-rank rows to `rank`;
+    with `anchors`, each agent's lane-following path over the future steps (`anchors`)."""
     agents = [s for s, _ in items]
     maps = [m for _, m in items]
     hist_valid = _pad([s.history_valid for s in agents], False)
@@ -428,6 +445,7 @@ def collate_predictor(
         map_class=torch.from_numpy(_pad([m.classes for m in maps])),
         map_mask=torch.from_numpy(_pad([np.ones(len(m.classes), bool) for m in maps], False)),
         map_invariant=torch.from_numpy(_pad([_invariant(m) for m in maps])),
+        **(_anchors(items) if anchors else {}),
     )
     return PredictorBatch(
         inputs=inputs,

@@ -25,6 +25,8 @@ class PredictorInput:
     map_mask: (B, E) bool — real elements.
     map_invariant: (B, E, N, 6) float or None — the rotation- and gauge-invariant covariance
         features of `simbench.models.predictor.map_features` (None: all zero, a certain map).
+    lane_anchor: (B, A, F, 2) float, metres, scene frame, or None — each agent's
+        lane-following path at its speed (`anchors`); lane_anchor_valid: (B, A) bool.
     """
 
     history: torch.Tensor
@@ -38,6 +40,8 @@ class PredictorInput:
     map_class: torch.Tensor
     map_mask: torch.Tensor
     map_invariant: torch.Tensor | None = None
+    lane_anchor: torch.Tensor | None = None
+    lane_anchor_valid: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> PredictorInput:
         moved = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -61,4 +65,6 @@ class PredictorInput:
             map_class=self.map_class,
             map_mask=self.map_mask,
             map_invariant=self.map_invariant,  # invariant by construction
+            lane_anchor=None if self.lane_anchor is None else self.lane_anchor @ rot.T + t,
+            lane_anchor_valid=self.lane_anchor_valid,
         )

@@ -317,6 +317,9 @@ class HiVTPredictor(nn.Module):
         self.loc_head = _mlp(2 * d, f * 2, 2 * d)
         self.scale_head = _mlp(2 * d, f * 2, 2 * d)
         self.logit_head = _mlp(2 * d, 1, d)
+        if cfg.lane_anchor:
+            self.anchor_embed = _mlp(2 * f + 1, d)
+            self.anchor_gate = _mlp(2 * d, 1, d)
 
     def forward(self, inp: PredictorInput) -> Forecast:
         cfg = self.cfg
@@ -379,10 +382,24 @@ class HiVTPredictor(nn.Module):
         for norm, layer in zip(self.node_norm, self.global_layers):
             h = layer(h, norm(h)[:, None] + edges, g_ok)
 
+        anchor = None
+        if cfg.lane_anchor:  # the lane-following path in each agent's frame, or zeros
+            f = cfg.future_steps
+            ok = torch.zeros(b, a, dtype=torch.bool, device=h.device)
+            anchor = h.new_zeros(b, a, f, 2)
+            if inp.lane_anchor is not None and inp.lane_anchor_valid is not None:
+                ok = inp.lane_anchor_valid
+                rel = inp.lane_anchor[:, :, :f] - origin[:, :, None]
+                anchor = local(rel, ci, si) * ok[..., None, None]
+            okf = ok[..., None].to(h.dtype)
+            h = h + self.anchor_embed(torch.cat([anchor.reshape(b, a, -1) * 0.1, okf], -1))
+
         # Multimodal decoder.
         k = cfg.num_modes
         z = torch.cat([h[:, :, None].expand(b, a, k, -1), self.mode_embed.expand(b, a, k, -1)], -1)
         loc = self.loc_head(z).reshape(b, a, k, cfg.future_steps, 2).cumsum(-2)
+        if anchor is not None:  # each mode follows the anchor as much as its gate says
+            loc = loc + torch.sigmoid(self.anchor_gate(z))[..., None] * anchor[:, :, None]
         scale = F.softplus(self.scale_head(z)).reshape(b, a, k, cfg.future_steps, 2) + 1e-3
         logits = self.logit_head(z)[..., 0]
         return Forecast(loc, scale.cumsum(-2), logits, origin, inp.heading)

@@ -1,0 +1,146 @@
+"""Lane-following anchors: where an agent would be if it kept its speed along its lane.
+
+The predictor is handed, per agent, one path read off the (estimated) map — the centerline it
+drives on, continued through the successor best aligned with it at each end — sampled at the
+agent's current speed every 0.1 s. A decoder mode can follow it (a learned gate per mode) or
+not; without a centerline near the agent there is no anchor. This gives the map a direct way
+into the forecast, which a small model trained for a few epochs on a CPU does not find by
+itself from attention over map tokens (the map-shift test shows it: without anchors a shifted
+map changes nothing).
+
+Lines are treated as undirected (a mapper's polylines have no reliable direction): each is
+followed in the direction closer to the agent's heading.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simbench.roads.types import MapClass
+
+MAX_OFFSET_M = 4.0  # a centerline farther than this from the agent is not its lane
+MAX_ANGLE = np.deg2rad(45.0)  # nor one whose direction differs more than this
+JOIN_M = 2.5  # a successor starts within this of the end of the current line
+ANGLE_COST_M = 3.0  # metres per radian of heading error when choosing lines
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _best_start(lines: np.ndarray, p: np.ndarray, heading: float):
+    """(element, segment, fraction, reversed) of the best projection of `p` on `lines` (L, N,
+    2), or None when no line is near enough and aligned."""
+    a, b = lines[:, :-1], lines[:, 1:]
+    d = b - a
+    dd = np.maximum((d * d).sum(-1), 1e-12)
+    t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
+    dist = np.linalg.norm(a + t[..., None] * d - p, axis=-1)  # (L, N-1)
+    err = _wrap(np.arctan2(d[..., 1], d[..., 0]) - heading)
+    rev = np.abs(err) > np.pi / 2
+    err = np.where(rev, _wrap(err + np.pi), err)
+    ok = (dist < MAX_OFFSET_M) & (np.abs(err) < MAX_ANGLE) & (dd > 1e-6)
+    if not ok.any():
+        return None
+    cost = np.where(ok, dist + ANGLE_COST_M * np.abs(err), np.inf)
+    e, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    return int(e), int(j), float(t[e, j]), bool(rev[e, j])
+
+
+def _successor(lines: np.ndarray, end: np.ndarray, direction: float, used: set[int]):
+    """The line (oriented) that continues from `end` best aligned with `direction`, or None."""
+    best, best_cost = None, np.inf
+    for e, line in enumerate(lines):
+        if e in used:
+            continue
+        for oriented in (line, line[::-1]):
+            gap = float(np.linalg.norm(oriented[0] - end))
+            if gap > JOIN_M:
+                continue
+            step = oriented[min(1, len(oriented) - 1)] - oriented[0]
+            err = abs(float(_wrap(np.arctan2(step[1], step[0]) - direction)))
+            if err < MAX_ANGLE and gap + ANGLE_COST_M * err < best_cost:
+                best, best_cost = (e, oriented), gap + ANGLE_COST_M * err
+    return best
+
+
+def lane_anchor(
+    points: np.ndarray,
+    classes: np.ndarray,
+    origin: np.ndarray,
+    heading: float,
+    speed: float,
+    steps: int,
+    dt: float = 0.1,
+    max_links: int = 4,
+) -> np.ndarray | None:
+    """(steps, 2) positions, scene frame, metres, every `dt` s at constant `speed` (m/s) along
+    the agent's lane; None without a centerline near the agent at `origin` (2,) with
+    `heading` (rad). points: (E, N, 2) map element means; classes: (E,)."""
+    lines = np.asarray(points, np.float64)[np.asarray(classes) == MapClass.CENTERLINE]
+    if len(lines) == 0 or lines.shape[1] < 2:
+        return None
+    start = _best_start(lines, np.asarray(origin, np.float64), float(heading))
+    if start is None:
+        return None
+    e, j, t, rev = start
+    line = lines[e][::-1] if rev else lines[e]
+    if rev:  # segment j of the reversed line is segment N-2-j of the original, t -> 1 - t
+        j, t = len(line) - 2 - j, 1.0 - t
+    first = line[j] + t * (line[j + 1] - line[j])
+    path = [first[None], line[j + 1 :]]
+    used = {e}
+    for _ in range(max_links):
+        end, prev = path[-1][-1], (path[-1][-2] if len(path[-1]) > 1 else path[-2][-1])
+        step = end - prev
+        nxt = _successor(lines, end, float(np.arctan2(step[1], step[0])), used)
+        if nxt is None:
+            break
+        used.add(nxt[0])
+        path.append(nxt[1][1:])
+    path = np.concatenate(path)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=-1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    path = path[keep]
+    if len(path) < 2:
+        return None
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
+    want = max(float(speed), 0.0) * dt * np.arange(1, steps + 1)
+    # beyond the end of the mapped lane: straight on along its last direction
+    tail = path[-1] - path[-2]
+    tail = tail / max(float(np.linalg.norm(tail)), 1e-9)
+    x = np.interp(want, s, path[:, 0]) + np.maximum(want - s[-1], 0.0) * tail[0]
+    y = np.interp(want, s, path[:, 1]) + np.maximum(want - s[-1], 0.0) * tail[1]
+    return np.stack([x, y], -1)
+
+
+def current_speed(history: np.ndarray, valid: np.ndarray, dt: float = 0.1, window: int = 5):
+    """m/s from the last `window` valid steps of `history` (H, 2), 0 without two."""
+    idx = np.flatnonzero(valid)
+    if len(idx) < 2:
+        return 0.0
+    idx = idx[-(window + 1) :]
+    return float(np.linalg.norm(history[idx[-1]] - history[idx[0]]) / ((idx[-1] - idx[0]) * dt))
+
+
+def batch_anchors(
+    history: np.ndarray,
+    history_valid: np.ndarray,
+    heading: np.ndarray,
+    points: np.ndarray,
+    classes: np.ndarray,
+    steps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Anchors of the A agents of one keyframe: (A, steps, 2) float32 scene frame and (A,)
+    bool; agents without a valid current state or a lane get none."""
+    a = len(heading)
+    out = np.zeros((a, steps, 2), np.float32)
+    ok = np.zeros(a, bool)
+    for i in range(a):
+        if not history_valid[i, -1]:
+            continue
+        speed = current_speed(history[i], history_valid[i])
+        path = lane_anchor(points, classes, history[i, -1], float(heading[i]), speed, steps)
+        if path is not None:
+            out[i], ok[i] = path, True
+    return out, ok
