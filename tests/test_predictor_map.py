@@ -207,3 +207,52 @@ def test_anchored_model_is_invariant_and_follows_its_anchor():
         without = model(PredictorInput(**{**inp.__dict__, "lane_anchor": None}))
     assert torch.allclose(a.loc, b.loc, atol=1e-4)
     assert not torch.allclose(a.loc, without.loc, atol=1e-3)
+
+
+def test_env_forecaster_feeds_anchors_and_invariant_features(tmp_path, monkeypatch):
+    """A segment predictor with anchors and invariant features drives the env's forecaster on
+    the observation with its LRPD covariance, and reads both."""
+    import gymnasium as gym
+    from safetensors.torch import save_file
+
+    import simbench.env  # noqa: F401
+    from simbench.config import to_dict
+    from simbench.env.forecasters import PredictorForecaster
+    from simbench.io import atomic_write_json
+    from simbench.train.predictor import PredictorRunConfig
+    from tests.test_env_models import SMALL
+
+    model_cfg = _segments(map_uncertainty="invariant", lane_anchor=True, num_modes=2)
+    cfg = PredictorRunConfig(model=model_cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = HiVTPredictor(cfg.model)
+    save_file(model.state_dict(), str(tmp_path / "model.safetensors"))
+    atomic_write_json(tmp_path / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
+    seen: dict[str, object] = {}
+    original = PredictorForecaster._extras
+
+    def spy(self, *args):
+        out = original(self, *args)
+        seen.update(out)
+        return out
+
+    monkeypatch.setattr(PredictorForecaster, "_extras", spy)
+    env = gym.make(
+        "simbench/ClosedLoop-v0",
+        config={
+            **SMALL,
+            "map_estimator": "observation",
+            "map_uncertainty": "full",
+            "forecaster": "predictor",
+            "predictor_run": str(tmp_path),
+        },
+    )
+    obs, _ = env.reset(seed=0)
+    for _ in range(2):
+        obs, *_ = env.step(np.zeros(2))
+    env.close()
+    assert {"map_invariant", "lane_anchor", "lane_anchor_valid"} <= set(seen)
+    assert torch.isfinite(seen["map_invariant"]).all() and seen["map_invariant"].abs().max() > 0
+    a = obs["agent_mask"] > 0
+    assert np.isfinite(obs["forecast_loc"][a]).all()

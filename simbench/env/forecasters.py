@@ -161,6 +161,36 @@ class PredictorForecaster(Forecaster):
             )
         self.rank = mc.map_rank
         self.max_agents = mc.max_agents
+        self.invariant = mc.map_uncertainty == "invariant"
+        self.anchors = mc.lane_anchor
+
+    def _extras(self, history: AgentHistory, m: MapEstimate, a1: int, pad, t) -> dict:
+        """The invariant covariance features and the lane anchors, for predictors that read
+        them: Σ of each element rebuilt as diag(D) + L·Lᵀ from the estimate's marginals and
+        factor rows (D = diag(marginal) − rowsum(L²), as the planner samples it)."""
+        from simbench.models.predictor.anchors import batch_anchors
+        from simbench.models.predictor.map_features import invariant_features
+
+        out = {}
+        if self.invariant:
+            e, n = m.mean.shape[:2]
+            rows = m.lowrank.reshape(e, 2 * n, -1).astype(np.float64)
+            var = np.stack([m.point_cov[..., 0, 0], m.point_cov[..., 1, 1]], -1).reshape(e, -1)
+            d = np.maximum(var - (rows**2).sum(-1), 0.0)
+            dense = rows @ rows.transpose(0, 2, 1) + d[:, :, None] * np.eye(2 * n)
+            out["map_invariant"] = t(pad(invariant_features(m.mean, dense)))
+        if self.anchors:
+            path, ok = batch_anchors(
+                history.position[:a1],
+                history.valid[:a1],
+                history.heading[:a1],
+                m.mean,
+                m.classes,
+                self.future_steps,
+            )
+            out["lane_anchor"] = t(path)
+            out["lane_anchor_valid"] = t(ok, self._torch.bool)
+        return out
 
     def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
         torch = self._torch
@@ -195,6 +225,7 @@ class PredictorForecaster(Forecaster):
             map_score=t(pad(m.scores)),
             map_class=t(pad(m.classes), torch.long),
             map_mask=t(emask, torch.bool),
+            **self._extras(history, m, a1, pad, t),
         )
         with torch.inference_mode():
             out = self.model(inp)
