@@ -130,14 +130,31 @@ def test_derived_seeds_are_stable_and_distinct() -> None:
 
 
 # --- report schema --------------------------------------------------------------------------
+def _row(m_ap: float, nll: float | None) -> dict:
+    keys = ("nll", "cov_only_nll", "coverage90", "ks", "energy_score", "mean_error_to_noise")
+    return {"mAP": m_ap, **{k: None if nll is None else nll for k in keys}}
+
+
 def _report() -> dict:
     pm = {"ego": 1.0, "all": 2.0}
     loop = {"collision_rate": 0.0, "offroad_rate": 0.5, "score": 0.7, "episodes": 2}
     return {
         "mapping": {
-            "det": {"mAP": 0.1, "nll": None, "kl_to_truth": None, "coverage90": None},
-            "iid-laplace": {"mAP": 0.2, "nll": 3.0, "kl_to_truth": 4.0, "coverage90": 0.8},
-            "lrpd": {"mAP": 0.3, "nll": 2.0, "kl_to_truth": 1.0, "coverage90": 0.9},
+            "det": {**_row(0.1, None), "energy_score": 1.0, "mean_error_to_noise": 1.1},
+            "iid-laplace": _row(0.2, 3.0),
+            "lrpd": _row(0.3, 2.0),
+        },
+        "mapping_reference": {
+            "observation": {
+                "mAP": 0.97,
+                "nll_true": -60.0,
+                "nll_diagonal": -8.0,
+                "nll_lrpd": -58.0,
+                "ks_true": 0.01,
+                "ks_diagonal": 0.4,
+                "coverage90_true": 0.9,
+                "coverage90_diagonal": 0.7,
+            }
         },
         "prediction": {
             v: {"minADE6": pm, "minFDE6": pm, "MR": pm}
@@ -158,6 +175,9 @@ def test_validate_report_accepts_the_schema_and_rejects_deviations() -> None:
     bad.append(r)
     r = _report()
     r["mapping"]["lrpd"]["nll"] = None  # only det may lack a density
+    bad.append(r)
+    r = _report()
+    del r["mapping_reference"]["observation"]["nll_true"]  # the sensor's rows are required
     bad.append(r)
     r = _report()
     del r["prediction"]["constant_velocity"]

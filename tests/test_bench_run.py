@@ -52,8 +52,11 @@ def test_report_schema_and_content(first_run) -> None:
     assert report["mapping"]["det"]["nll"] is None
     for head in ("iid-laplace", "lrpd"):
         row = report["mapping"][head]
-        assert all(isinstance(row[k], float) for k in ("nll", "kl_to_truth", "coverage90"))
-        assert 0.0 <= row["coverage90"] <= 1.0
+        keys = ("nll", "cov_only_nll", "coverage90", "ks", "energy_score")
+        assert all(isinstance(row[k], float) for k in keys)
+        assert 0.0 <= row["coverage90"] <= 1.0 and 0.0 <= row["ks"] <= 1.0
+    ref = report["mapping_reference"]["observation"]
+    assert 0.0 <= ref["mAP"] <= 1.0 and ref["nll_true"] <= ref["nll_diagonal"]
     for row in report["mapping"].values():
         assert 0.0 <= row["mAP"] <= 1.0
     for v, row in report["prediction"].items():

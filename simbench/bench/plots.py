@@ -62,8 +62,8 @@ def plot_sweep_nll(report: dict[str, Any], out: Path) -> None:
     ells = [r["length_scale"] for r in rows]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, key, label in (
-        (axes[0], "nll", "NLL (nats / element)"),
-        (axes[1], "kl_to_truth", "KL(truth ‖ prediction) (nats)"),
+        (axes[0], "nll", "GT's NLL (nats / element)"),
+        (axes[1], "cov_only_nll", "covariance-only NLL at the observation (nats)"),
     ):
         x = _axis(ax, ells, label)
         for head in ("iid-laplace", "lrpd"):
@@ -71,9 +71,9 @@ def plot_sweep_nll(report: dict[str, Any], out: Path) -> None:
                 np.nan if r["mapping"][head][key] is None else r["mapping"][head][key] for r in rows
             ]
             ax.plot(x, y, "o-", color=COLORS[head], label=head)
-        if key == "nll":
-            y = [np.nan if r["oracle_nll"] is None else r["oracle_nll"] for r in rows]
-            ax.plot(x, y, "k--", label="oracle (Σ_true)")
+        if key == "cov_only_nll":
+            y = [np.nan if r["observation_nll"] is None else r["observation_nll"] for r in rows]
+            ax.plot(x, y, "k--", label="N(obs, Σ_true)")
         ax.legend(fontsize=8)
     fig.suptitle("Map likelihood against the noise correlation length", fontsize=10)
     fig.tight_layout()

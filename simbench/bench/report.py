@@ -2,17 +2,26 @@
 
 ``report.json`` has exactly the keys::
 
-    {"mapping":     {head: {"mAP", "nll", "kl_to_truth", "coverage90"}},
+    {"mapping":     {head: {"mAP", "nll", "cov_only_nll", "coverage90", "ks",
+                            "energy_score", "mean_error_to_noise"}},
+     "mapping_reference": {"observation": {"mAP", "nll_true", "nll_diagonal", "nll_lrpd",
+                            "ks_true", "ks_diagonal", "coverage90_true", "coverage90_diagonal"}},
      "prediction":  {variant: {"minADE6", "minFDE6", "MR"}}, each {"ego": x, "all": y},
                    (the sweep's rows have no "none": it evaluates map-based predictors)
      "closed_loop": {variant: {"collision_rate", "offroad_rate", "score", "episodes"}},
-     "sweep":       [{"length_scale", "oracle_nll", "mapping", "prediction", "closed_loop"}],
+     "sweep":       [{"length_scale", "observation_nll", "mapping", "prediction",
+                      "closed_loop"}],
      "preset": str, "seed": int}
 
 heads det, iid-laplace, lrpd; prediction variants none (no map), gt, det, iid-laplace, lrpd,
 constant_velocity; closed-loop variants gt, det, iid-laplace, lrpd. Numbers are rounded to
 6 significant digits; null only where a metric is undefined (the det head has no density, so
-its NLL, KL and coverage are null). Nothing in it depends on timing or on the machine.
+its NLL, covariance-only NLL, coverage and KS are null). ``mapping_reference.observation`` is
+the sensor itself as a mapper (`simbench.models.mapper.observation_reference`): its mAP with
+score 1, and the GT's NLL under N(obs, Σ_true), N(obs, diag Σ_true) and N(obs, rank-R fit) —
+what a head of each family reaches with the observation's mean. ``observation_nll`` of a sweep
+row is the GT's NLL under N(obs, Σ_true) at that ℓ. Nothing in it depends on timing or on the
+machine.
 """
 
 from __future__ import annotations
@@ -27,12 +36,39 @@ from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, TABLE2_VARIANTS, 
 from simbench.errors import DataError
 from simbench.io import atomic_write_bytes, atomic_write_json
 
-REPORT_VERSION = 2  # 2: Table II has the no-map row
+REPORT_VERSION = 3  # 2: Table II has the no-map row; 3: proper scores and the observation rows
 EVALS = ("mapping", "prediction", "closed_loop", "sweep")
-MAPPING_KEYS = ("mAP", "nll", "kl_to_truth", "coverage90")
+MAPPING_KEYS = (
+    "mAP",
+    "nll",
+    "cov_only_nll",
+    "coverage90",
+    "ks",
+    "energy_score",
+    "mean_error_to_noise",
+)
+DENSITY_KEYS = ("nll", "cov_only_nll", "coverage90", "ks")  # null for det
+REFERENCE_KEYS = (
+    "mAP",
+    "nll_true",
+    "nll_diagonal",
+    "nll_lrpd",
+    "ks_true",
+    "ks_diagonal",
+    "coverage90_true",
+    "coverage90_diagonal",
+)
 PREDICTION_KEYS = ("minADE6", "minFDE6", "MR")
 CLOSED_LOOP_KEYS = ("collision_rate", "offroad_rate", "score", "episodes")
-REPORT_KEYS = ("mapping", "prediction", "closed_loop", "sweep", "preset", "seed")
+REPORT_KEYS = (
+    "mapping",
+    "mapping_reference",
+    "prediction",
+    "closed_loop",
+    "sweep",
+    "preset",
+    "seed",
+)
 PREDICTION_ROWS = (*TABLE2_VARIANTS, "constant_velocity")
 # Fewer paired episodes than this per cell and closed-loop numbers are outcomes, not rates.
 MIN_RATE_EPISODES = 5
@@ -55,10 +91,30 @@ def number(x: Any) -> float | int | None:
 def _mapping_row(r: dict[str, Any]) -> dict[str, Any]:
     coverage = r.get("coverage") or {}
     return {
-        "mAP": number(r["mAP"]),
-        "nll": number(r["nll"]),
-        "kl_to_truth": number(r["kl_to_truth"]),
+        **{k: number(r.get(k)) for k in MAPPING_KEYS if k != "coverage90"},
         "coverage90": number(coverage.get("90")),
+    }
+
+
+def _reference_row(obs: dict[str, Any]) -> dict[str, Any]:
+    """The observation's reference row from `evaluate_observation`'s output."""
+    dens = obs.get("densities") or {}
+    lrpd = next((v for k, v in dens.items() if k.startswith("lrpd")), {})
+
+    def get(family: dict[str, Any], key: str) -> float | None:
+        if key == "coverage90":
+            return number((family.get("coverage") or {}).get("90"))
+        return number(family.get(key))
+
+    return {
+        "mAP": number(obs["mAP"]),
+        "nll_true": get(dens.get("true", {}), "nll"),
+        "nll_diagonal": get(dens.get("diagonal", {}), "nll"),
+        "nll_lrpd": get(lrpd, "nll"),
+        "ks_true": get(dens.get("true", {}), "ks"),
+        "ks_diagonal": get(dens.get("diagonal", {}), "ks"),
+        "coverage90_true": get(dens.get("true", {}), "coverage90"),
+        "coverage90_diagonal": get(dens.get("diagonal", {}), "coverage90"),
     }
 
 
@@ -92,11 +148,13 @@ def build_report(evals: dict[str, Any], preset: str, seed: int) -> dict[str, Any
     sweep = []
     for row in evals["sweep"]:
         ell = row["length_scale"]
-        oracle = [row["mapping"][h]["oracle_nll"] for h in HEADS if h != "det"]
+        floors = next(
+            (row["mapping"][h]["floors"] for h in HEADS if row["mapping"][h].get("floors")), None
+        )
         sweep.append(
             {
                 "length_scale": number(ell),
-                "oracle_nll": number(min((o for o in oracle if o is not None), default=None)),
+                "observation_nll": number((floors or {}).get("full")),
                 "mapping": {h: _mapping_row(row["mapping"][h]) for h in HEADS},
                 "prediction": _prediction_table(row["prediction"]),
                 "closed_loop": {v: _closed_loop_row(r) for v, r in sweep_loop[ell].items()},
@@ -104,6 +162,7 @@ def build_report(evals: dict[str, Any], preset: str, seed: int) -> dict[str, Any
         )
     return {
         "mapping": {h: _mapping_row(mapping[h]) for h in HEADS},
+        "mapping_reference": {"observation": _reference_row(mapping["observation"])},
         "prediction": _prediction_table(evals["prediction"]),
         "closed_loop": {v: _closed_loop_row(loop["variants"][v]) for v in PREDICTION_VARIANTS},
         "sweep": sweep,
@@ -131,8 +190,13 @@ def validate_report(report: dict[str, Any]) -> None:
     for h, row in report["mapping"].items():
         need(sorted(row) == sorted(MAPPING_KEYS), f"mapping.{h} keys")
         need(is_num(row["mAP"]), f"mapping.{h}.mAP")
-        for k in ("nll", "kl_to_truth", "coverage90"):
-            need(is_num(row[k], nullable=h == "det"), f"mapping.{h}.{k}")
+        for k in MAPPING_KEYS[1:]:
+            nullable = (h == "det" and k in DENSITY_KEYS) or k == "mean_error_to_noise"
+            need(is_num(row[k], nullable=nullable), f"mapping.{h}.{k}")
+    ref = report["mapping_reference"]
+    need(sorted(ref) == ["observation"], "mapping_reference keys")
+    need(sorted(ref["observation"]) == sorted(REFERENCE_KEYS), "mapping_reference.observation")
+    need(is_num(ref["observation"]["mAP"]), "mapping_reference.observation.mAP")
     need(sorted(report["prediction"]) == sorted(PREDICTION_ROWS), "prediction variants")
     for v, row in report["prediction"].items():
         need(sorted(row) == sorted(PREDICTION_KEYS), f"prediction.{v} keys")
@@ -156,7 +220,7 @@ def model_metrics(eval_dir: Path) -> dict[str, dict[str, Any]]:
     out: dict[str, Any] = {"frames": mapping[HEADS[0]]["num_frames"]}
     for h in HEADS:
         out[f"mapper-{h}"] = _mapping_row(mapping[h])
-    for v in PREDICTION_VARIANTS:
+    for v in TABLE2_VARIANTS:
         out[f"predictor-{v}"] = prediction[v]
     return out
 
@@ -193,7 +257,6 @@ def markdown(
 ) -> str:
     """The human report: Tables I and II in the paper's manner, closed-loop safety, sweep."""
     loop = evals["closed_loop"]
-    mapping = evals["mapping"]
     lines = [
         f"# simbench bench — preset `{report['preset']}`, seed {report['seed']}",
         "",
@@ -214,23 +277,37 @@ def markdown(
         "",
         "## Table I — online mapping (validation)",
         "",
-        "mAP over Chamfer thresholds {0.5, 1.0, 1.5} m (MapTR protocol); NLL and KL to the "
-        "truth in nats per element (2N coordinates) on Hungarian-matched predictions; 90 % "
-        "coverage of the Mahalanobis region. The det head has no density: its NLL, KL and "
-        "coverage are undefined (—, null in report.json).",
+        "mAP over Chamfer thresholds {0.5, 1.0, 1.5} m (MapTR protocol). On Hungarian-matched "
+        "predictions: the GT's NLL (a proper score; nats per element, 2N coordinates), 90 % "
+        "coverage of the Mahalanobis region, KS of the GT's Mahalanobis² against χ²(2N) "
+        "(0 = calibrated) and the energy score (m). *cov-only NLL*: each head's covariance "
+        "at the observation's mean, shared by every head, on the elements the sensor saw "
+        "whole — a covariance that absorbs its own mean's errors cannot win it. err/noise: "
+        "RMS error of the mean over the RMS sensor noise on those elements. The first rows "
+        "are the sensor itself: its observed elements with score 1 (mAP), and the GT under "
+        "N(obs, Σ_true), N(obs, diag Σ_true) and N(obs, rank-R fit of Σ_true) — the "
+        "covariance-only floor of each family. The det head has no density (—).",
         "",
-        "| head | mAP | NLL | KL to truth | coverage 90 % |",
-        "|---|---|---|---|---|",
+        "| head | mAP | NLL | cov-only NLL | coverage 90 % | KS | energy | err/noise |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    ref = report["mapping_reference"]["observation"]
+    lines += [
+        f"| observation, N(obs, Σ_true) | {_f(ref['mAP'], 4)} | — | {_f(ref['nll_true'], 2)} "
+        f"| {_f(ref['coverage90_true'])} | {_f(ref['ks_true'])} | — | 1 |",
+        f"| observation, N(obs, diag Σ_true) | {_f(ref['mAP'], 4)} | — "
+        f"| {_f(ref['nll_diagonal'], 2)} | {_f(ref['coverage90_diagonal'])} "
+        f"| {_f(ref['ks_diagonal'])} | — | 1 |",
+        f"| observation, N(obs, rank-R fit) | {_f(ref['mAP'], 4)} | — "
+        f"| {_f(ref['nll_lrpd'], 2)} | — | — | — | 1 |",
     ]
     for h in HEADS:
         r = report["mapping"][h]
         lines.append(
-            f"| {h} | {_f(r['mAP'], 4)} | {_f(r['nll'], 2)} | {_f(r['kl_to_truth'], 2)} "
-            f"| {_f(r['coverage90'])} |"
+            f"| {h} | {_f(r['mAP'], 4)} | {_f(r['nll'], 2)} | {_f(r['cov_only_nll'], 2)} "
+            f"| {_f(r['coverage90'])} | {_f(r['ks'])} | {_f(r['energy_score'])} "
+            f"| {_f(r['mean_error_to_noise'], 2)} |"
         )
-    oracle = [mapping[h]["oracle_nll"] for h in HEADS if mapping[h]["oracle_nll"] is not None]
-    if oracle:
-        lines += ["", f"Oracle NLL (GT under the exact Σ_true, the floor): {min(oracle):.2f}."]
     lines += [
         "",
         "## Table II — motion prediction (validation)",
@@ -306,7 +383,8 @@ def markdown(
         ]
     lines += [
         "",
-        "| ℓ (m) | oracle NLL | NLL iid | NLL lrpd | KL iid | KL lrpd | minFDE6 iid | "
+        "| ℓ (m) | NLL N(obs, Σ_true) | NLL iid | NLL lrpd | cov-only iid | cov-only lrpd "
+        "| minFDE6 iid | "
         "minFDE6 lrpd | collision iid | collision lrpd | score iid | score lrpd "
         "| Δscore lrpd − iid | n |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -317,11 +395,11 @@ def markdown(
         delta = cl["lrpd"][f"minus_{BASELINE}"].get("score")
         cells = [
             f"{row['length_scale']:g}",
-            _f(row["oracle_nll"], 2),
+            _f(row["observation_nll"], 2),
             _f(m["iid-laplace"]["nll"], 2),
             _f(m["lrpd"]["nll"], 2),
-            _f(m["iid-laplace"]["kl_to_truth"], 2),
-            _f(m["lrpd"]["kl_to_truth"], 2),
+            _f(m["iid-laplace"]["cov_only_nll"], 2),
+            _f(m["lrpd"]["cov_only_nll"], 2),
             _f(pr["iid-laplace"]["minFDE6"]["all"]),
             _f(pr["lrpd"]["minFDE6"]["all"]),
             *(
@@ -340,7 +418,8 @@ def markdown(
         "## Files",
         "",
         "`report.json` holds the numbers above (schema in docs/bench.md); the eval stages' "
-        "full outputs (per-class AP, oracle NLL, energy score, per-variant reasons of episode "
+        "full outputs (per-class AP, family floors, KL to the observation's law, per-variant "
+        "reasons of episode "
         "ends, …) are in `../eval/`.",
         "",
     ]

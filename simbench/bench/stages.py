@@ -144,18 +144,24 @@ def train_predictor(
 def evaluate_mappers(
     runs: dict[str, Path], data: Path, samples: int, seed: int, device: str
 ) -> dict[str, Any]:
-    """`evaluate_mapper` of every run on `data`: {head: report}."""
+    """`evaluate_mapper` of every run on `data`: {head: report}, plus "observation": the
+    sensor's reference rows (`evaluate_observation`, at the lrpd run's rank)."""
     from simbench.data.reader import open_dataset
     from simbench.models.mapper.evaluate import evaluate_mapper
+    from simbench.models.mapper.observation_reference import evaluate_observation
     from simbench.train.mapper import load_mapper_run
 
     dataset = open_dataset(data)
-    out = {}
+    out: dict[str, Any] = {}
+    rank = 6
     for head, run in runs.items():
         model, config, _ = load_mapper_run(run, device)
+        if config.model.head == "lrpd":
+            rank = config.model.rank
         out[head] = evaluate_mapper(
             model, config, dataset, samples=samples, seed=seed, device=device
         )
+    out["observation"] = evaluate_observation(dataset, rank=rank, samples=samples, seed=seed)
     return out
 
 
