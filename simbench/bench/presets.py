@@ -131,7 +131,7 @@ _SMALL_MAPPER = {
     "num_heads": 4,
     "num_layers": 2,
     "dim_feedforward": 64,
-    "num_queries": 40,
+    "num_queries": 100,
 }
 _SMALL_NOTE = (
     "The models are small and briefly trained on CPU: compare the heads with each other, not "
@@ -160,12 +160,8 @@ PRESETS: dict[str, Preset] = {
         loop_map="mapper",
         reference="require",
         mapper_model=_SMALL_MAPPER,
-        mapper_train={
-            "epochs": 16,
-            "warmup_steps": 50,
-            "kappa_warmup_epochs": 3.0,
-            "kappa_ramp_epochs": 3.0,
-        },
+        # Seeded from the observation, the mappers need few steps (docs/mapping.md).
+        mapper_train={"epochs": 3, "warmup_steps": 30},
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 12, "warmup_steps": 30},
         model_seed=0,
@@ -184,12 +180,7 @@ PRESETS: dict[str, Preset] = {
         episode_s=15.0,
         loop_map="observation",
         mapper_model=_SMALL_MAPPER,
-        mapper_train={
-            "epochs": 16,
-            "warmup_steps": 50,
-            "kappa_warmup_epochs": 3.0,
-            "kappa_ramp_epochs": 3.0,
-        },
+        mapper_train={"epochs": 4, "warmup_steps": 30},
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 10, "warmup_steps": 30},
         note=_SMALL_NOTE,
@@ -212,17 +203,11 @@ PRESETS: dict[str, Preset] = {
             "num_heads": 8,
             "num_layers": 4,
             "dim_feedforward": 512,
-            "num_queries": 60,
+            "num_queries": 100,
             "rank": 12,
             "norm": "batch",
         },
-        mapper_train={
-            "epochs": 60,
-            "batch_size": 32,
-            "warmup_steps": 300,
-            "kappa_warmup_epochs": 10.0,
-            "kappa_ramp_epochs": 10.0,
-        },
+        mapper_train={"epochs": 20, "batch_size": 32, "warmup_steps": 300},
         predictor_train={"epochs": 30},
         threads=8,
         workers=8,
