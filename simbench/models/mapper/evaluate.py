@@ -14,6 +14,9 @@
   (`simbench.metrics.family_floors`: Σ_true itself, its diagonal, its rank-R factor-analysis
   fit). ``mean_error_rms`` / ``noise_rms`` / ``mean_error_to_noise`` compare the mean's error
   with the sensor noise (√ of the mean diagonal of Σ_true) on those elements.
+- **The low-rank loophole** (lrpd): ``lowrank`` holds the medians over matched elements of
+  the share of the mean's error μ − GT that lies in span(L) (1 = the factor explains the
+  whole error away as correlated noise), of tr(κ·L·Lᵀ) and of tr(D) (m² per element).
 - ``kl_to_observation_law`` = KL(N(obs, Σ_true) ‖ N(μ_pred, Σ_pred)): how far the prediction
   is from the law of the observation given the GT. It is *not* a score — a perfect N(GT,
   Σ_true) is 2·(its NLL gap) away from it, copying the observation scores 0 and inflating Σ
@@ -106,6 +109,9 @@ class MapperEvaluator:
         self.floors = FamilyFloors(model.cfg.rank if model.cfg.head == "lrpd" else 6)
         self.matched = 0
         self.observed = 0
+        self.span_share: list[torch.Tensor] = []
+        self.lowrank_trace: list[torch.Tensor] = []
+        self.diag_trace: list[torch.Tensor] = []
         self.sq_err = 0.0
         self.sq_noise = 0.0
 
@@ -136,6 +142,8 @@ class MapperEvaluator:
             self.nll.update(dist, target)
             self.coverage.update(dist, target)
             self.ks.update(dist, target)
+        if getattr(dist, "factor", None) is not None:
+            self._lowrank(dist, mean - target)
         obs_idx = observation_of_gt(batch)[mt.batch, mt.gt]
         closed = batch["gt_closed"][mt.batch, mt.gt]
         # In a re-ordered ring the closing point repeats the first one, so the permuted
@@ -162,6 +170,14 @@ class MapperEvaluator:
         self.cov_only.update(dataclasses.replace(sub, mean=obs), tgt)
         self.kl.update(sub, obs, true_cov=cov)
 
+    def _lowrank(self, dist: Any, err: torch.Tensor) -> None:
+        factor = dist.factor * dist.kappa_t.reshape(-1, 1, 1).sqrt()
+        q, _ = torch.linalg.qr(factor)  # orthonormal basis of span(L), (M, 2N, R)
+        inside = (q.mT @ err[..., None]).squeeze(-1).pow(2).sum(-1)
+        self.span_share.append(inside / err.pow(2).sum(-1).clamp_min(1e-12))
+        self.lowrank_trace.append(factor.pow(2).sum((-2, -1)))
+        self.diag_trace.append(dist.diag.sum(-1))
+
     def compute(self) -> dict[str, Any]:
         ap = self.ap.compute()
         coords = max(self.observed * 2 * self.model.cfg.num_points, 1)
@@ -187,7 +203,15 @@ class MapperEvaluator:
             "noise_rms": noise,
             "mean_error_to_noise": err / noise if err is not None and noise else None,
             "kl_to_observation_law": None,
+            "lowrank": None,
         }
+        if self.span_share:
+            med = {
+                "error_share_in_span": self.span_share,
+                "trace_lowrank": self.lowrank_trace,
+                "trace_diag": self.diag_trace,
+            }
+            report["lowrank"] = {k: float(torch.cat(v).median()) for k, v in med.items()}
         if self.probabilistic and self.matched:
             nll = self.nll.compute()
             report["nll"] = nll["nll"]
