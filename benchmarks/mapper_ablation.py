@@ -125,18 +125,21 @@ def main() -> None:
                     args.train_seed, args.jobs)  # fmt: skip
     val = dataset(args.preset, out / "data" / f"{args.preset}-val", args.val_scenes,
                   args.val_seed, args.jobs)  # fmt: skip
-    jobs = []
+    configs = {}
     for name in names:
         head, overrides = VARIANTS[name]
         merged = {"model": dict(model), "train": dict(train_overrides), "loss": {}}
         for table, vals in overrides.items():
             merged[table].update(vals)
-        config = out / "configs" / f"{name.replace(' ', '_')}.toml"
-        write_config(ROOT / "models" / f"mapper-{head}.toml", config, merged)
-        for seed in seeds:
-            slug = f"{name.replace(' ', '_')}-s{seed}"
+        configs[name] = out / "configs" / f"{name.replace(' ', '_')}.toml"
+        write_config(ROOT / "models" / f"mapper-{head}.toml", configs[name], merged)
+    # Seed-major order: an interrupted experiment has every variant for its first seeds.
+    jobs = []
+    for seed in seeds:
+        for name in names:
+            run_dir = out / "runs" / f"{name.replace(' ', '_')}-s{seed}"
             jobs.append({"variant": name, "seed": seed, "train": train, "val": val,
-                         "config": str(config), "out": str(out / "runs" / slug)})  # fmt: skip
+                         "config": str(configs[name]), "out": str(run_dir)})  # fmt: skip
     with ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(one_run, jobs))
     by_variant: dict[str, list[dict[str, Any]]] = {}

@@ -3,17 +3,18 @@
 For each noise preset, generates a training dataset and a validation dataset from another
 root seed (reused when present), trains every head on the same data with the same seed,
 evaluates each on the validation keyframes and prints a markdown table and one JSON object
-with mAP (MapTR protocol), NLL, the oracle's NLL (the corruptor's exact Σ), KL to the truth
-and coverage of the 50/90/99 % regions.
+with mAP (MapTR protocol), the GT's NLL, the covariance-only NLL at the observation's mean,
+the family floors, coverage of the 90 % region, KS and the energy score, with the
+observation's reference rows (the sensor as a mapper) from `simbench eval mapper`.
 
 Configs are ``models/mapper-<head>.toml`` with ``--train KEY=VALUE`` overrides of [train]
-(e.g. a shorter κ schedule for fewer epochs), written to ``<out>/configs``. Runs go to
+(e.g. a smaller warm-up), written to ``<out>/configs``. Runs go to
 ``<out>/runs/<preset>-<head>`` and are reused when their evaluation exists; ``--jobs`` runs
 go in parallel, one torch thread each. Every command run is printed to stderr.
 
     python benchmarks/mapper_experiment.py --out DIR [--presets correlated,iid]
         [--heads det,iid-laplace,blockdiag,lrpd] [--train-scenes 42] [--val-scenes 8]
-        [--epochs 8] [--train kappa_warmup_epochs=2 ...] [--jobs 2]
+        [--epochs 8] [--train KEY=VALUE ...] [--jobs 2]
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from _experiment import cached_json, run, write_config
 from simbench.cli_args import parse_param
 
 ROOT = Path(__file__).resolve().parent.parent
-METRICS = ("mAP", "nll", "oracle_nll", "kl_to_truth", "coverage90")
+METRICS = ("mAP", "nll", "cov_only_nll", "coverage90", "ks", "energy_score")
 
 
 def dataset(preset: str, out: Path, scenes: int, seed: int, workers: int) -> str:
@@ -57,8 +58,9 @@ def row(result: dict[str, Any]) -> dict[str, Any]:
     return {
         "mAP": result["mAP"],
         "nll": result.get("nll"),
-        "oracle_nll": result.get("oracle_nll"),
-        "kl_to_truth": result.get("kl_to_truth"),
+        "cov_only_nll": result.get("cov_only_nll"),
+        "floors": result.get("floors"),
+        "ks": result.get("ks"),
         "coverage90": cov.get("90"),
         "coverage": cov or None,
         "energy_score": result.get("energy_score"),
