@@ -161,3 +161,24 @@ def test_reset_redraws_the_traffic_deterministically_instead_of_failing():
     _, plain = env.reset(seed=44)
     assert plain["traffic_redraws"] == 0 and "traffic_redraw_reasons" not in plain
     env.close()
+
+
+def test_a_sumo_crash_can_end_the_episode_as_truncated_for_rl_trainers():
+    config = {**SMALL, "traffic": {**SMALL["traffic"], "interface": "traci"}}
+    env = gym.make(
+        "simbench/ClosedLoop-v0", config={**config, "truncate_on_simulator_error": True}
+    ).unwrapped
+    env.reset(seed=0)
+    obs, *_ = env.step(np.zeros(2))
+    os.kill(env._backend._ls.pid, signal.SIGSEGV)
+    again, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert (reward, terminated, truncated) == (0.0, False, True)
+    assert info["reason"] == info["episode"]["reason"] == "simulator_error"
+    assert "call reset" in info["simulator_error"] and info["episode"]["steps"] == 1
+    for key in obs:  # the last observation again
+        np.testing.assert_array_equal(again[key], obs[key])
+    with pytest.raises(EpisodeStateError):
+        env.step(np.zeros(2))
+    env.reset(seed=1)
+    env.step(np.zeros(2))
+    env.close()

@@ -87,6 +87,10 @@ class ClosedLoopConfig:
     include_agent_states: add the agents' current [x, y, yaw, vx, vy] to the observation.
     terminate_on_collision / terminate_on_offroad: end the episode when the ego hits a
         vehicle / its centre leaves the drivable area.
+    truncate_on_simulator_error: a simulator failure in `step` (`SimulatorError`, e.g. the
+        SUMO child of ``traffic.interface = "traci"`` crashed) ends the episode as truncated
+        (info ``reason`` "simulator_error") instead of raising, so that an RL trainer resets
+        and goes on; the next reset starts a fresh simulation.
     """
 
     backend: str = "sumo"
@@ -113,6 +117,7 @@ class ClosedLoopConfig:
     include_agent_states: bool = False
     terminate_on_collision: bool = True
     terminate_on_offroad: bool = True
+    truncate_on_simulator_error: bool = False
     action: ActionConfig = field(default_factory=ActionConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     kinematics: BicycleModel = field(default_factory=BicycleModel)

@@ -193,6 +193,7 @@ class ClosedLoopEnv(gym.Env):
         self._route_rng = np.random.default_rng(route_ss)
         self._route = self._plan_route(lane)
         obs, _ = self._observe(current, lane)
+        self._last_obs = obs
         self._state = "running"
         return obs, {"time_s": 0.0, "road_seed": road_seed, **self._backend.start_info}
 
@@ -205,15 +206,18 @@ class ClosedLoopEnv(gym.Env):
         ego = cfg.kinematics.step(self._ego, accel, steer, DT)
         try:
             frame = self._backend.step(ego)
-        except SimulatorError:
+        except SimulatorError as exc:
             self._state = "idle"
-            raise
+            if not cfg.truncate_on_simulator_error:
+                raise
+            return self._simulator_failed(exc)
         self._accel = (ego[3] - self._ego[3]) / DT
         self._ego, self._steer = ego, steer
         self._steps += 1
         self._history.push(frame)
         lane = self._match(ego)
         obs, record = self._observe(frame, lane)
+        self._last_obs = obs
         velocity = cfg.kinematics.velocity(ego, steer)
         metrics = self._scorer.update(
             SafetyFrame(
@@ -256,6 +260,21 @@ class ClosedLoopEnv(gym.Env):
                 "reason": reason or "time_limit",
             }
         return obs, float(reward), terminated, truncated, info
+
+    def _simulator_failed(
+        self, exc: SimulatorError
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """The episode ends as truncated at the last observation (truncate_on_simulator_error):
+        a trainer resets, and the backend starts a fresh simulation."""
+        self._state = "done"
+        summary = {**self._scorer.summary(), "steps": self._steps, "reason": "simulator_error"}
+        info = {
+            "time_s": self._steps * DT,
+            "reason": "simulator_error",
+            "simulator_error": str(exc),
+            "episode": summary,
+        }
+        return self._last_obs, 0.0, False, True, info
 
     def close(self) -> None:
         """Release the simulator; a later `reset` starts a new one. Safe to call twice."""
