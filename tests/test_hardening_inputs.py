@@ -175,6 +175,10 @@ CASES: dict[str, tuple[Callable[[Path], list[str]], str]] = {
                                          lambda m: m["config"].pop("patch"))],
         "patch",
     ),
+    "manifest-without-noise": (  # the synthetic dataset has none: inspect cannot check it
+        lambda w: ["inspect", str(w / "data")],
+        "no [noise] table",
+    ),
     # damaged runs
     "model-json-a-list": (
         lambda w: ["eval", "mapper", _raw(w / "run", w / "r1", "model.json", "[]"), "--data",

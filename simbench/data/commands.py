@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from simbench.cli_args import atomic_output, output_path, seed_type
-from simbench.errors import ConfigError
+from simbench.errors import ConfigError, DataError
 from simbench.executors import add_executor_args
 from simbench.scenario import DEFAULT_SCENARIO, load_scenario
 
@@ -91,6 +91,11 @@ def _inspect(args: argparse.Namespace) -> int:
     from simbench.data.stats import inspect_dataset
 
     ds = open_dataset(args.dir, verify=True)
+    if not isinstance(ds.config.get("noise"), dict):  # the exactness check re-derives Σ_true
+        raise DataError(
+            f"{args.dir} has no [noise] table in its manifest's config; inspect needs the "
+            "noise model the dataset was made with (datasets of `simbench generate` have it)"
+        )
     with tqdm(total=len(ds), unit="keyframe", desc="inspect", file=sys.stderr) as bar:
         report = inspect_dataset(ds, progress=bar.update)
     print(json.dumps(report, sort_keys=True) if args.json else _format_inspect(report))
