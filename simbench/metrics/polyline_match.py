@@ -48,9 +48,8 @@ def _resample_group(pts: np.ndarray, n: int) -> np.ndarray:
     pos = length > 0
     if pos.any():  # linspace changes its arithmetic for all rows if any row has zero length
         t[pos] = np.linspace(0.0, length[pos], n, axis=1)
-    idx = np.zeros((k, n), dtype=np.intp)  # first segment ending past t (P-1: past the end)
-    for i in range(p - 1):
-        idx += ends[:, i, None] <= t
+    # First segment ending past t (P-1: past the end).
+    idx = (ends[:, None, :] <= t[:, :, None]).sum(axis=2, dtype=np.intp)
     seg_i = np.minimum(idx, p - 2) + np.arange(k)[:, None] * (p - 1)
     starts = np.concatenate([np.zeros((k, 1)), ends[:, :-1]], axis=1)
     start = starts.ravel()[seg_i]  # running length at the segment's start
@@ -97,12 +96,14 @@ def _turn_cosines(lines: np.ndarray) -> np.ndarray:
     """
     d = np.diff(lines, axis=1)
     norm = np.sqrt((d * d).sum(axis=2))
-    u = d / np.where(norm > 0, norm, 1.0)[..., None]
-    u = np.where((norm > 0)[..., None], u, np.nan)
+    u = d / np.where(norm > 0, norm, 1.0)[..., None]  # zero-length segments: u = 0
     closed = (lines[:, 0] == lines[:, -1]).all(axis=1) & (lines.shape[1] >= 4)
-    wrap = np.where(closed[:, None], (u[:, -1] * u[:, 0]).sum(axis=1)[:, None], 1.0)
-    cos = np.concatenate([(u[:, :-1] * u[:, 1:]).sum(axis=2), wrap], axis=1)
-    return np.nan_to_num(cos, nan=-1.0)
+    wrap = np.where(closed, (u[:, -1] * u[:, 0]).sum(axis=1), 1.0)
+    cos = np.concatenate([(u[:, :-1] * u[:, 1:]).sum(axis=2), wrap[:, None]], axis=1)
+    zero = norm == 0
+    cos[:, :-1][zero[:, :-1] | zero[:, 1:]] = -1.0
+    cos[:, -1][closed & (zero[:, -1] | zero[:, 0])] = -1.0
+    return cos
 
 
 def buffer_reach(radius: float = BUFFER_RADIUS) -> float:
@@ -216,26 +217,37 @@ def _inside_buffer(
     radius cover GEOS's simplification of the input (1 %) and rounding; pairs this test
     does not settle go to shapely.
     """
+    out = np.zeros(len(tame_b), dtype=bool)
+    todo = np.flatnonzero(tame_b)
+    for rows in (slice(None, None, 7), slice(None)):  # a few witnesses settle most pairs
+        if len(todo) == 0:
+            break
+        hit = _witness(d2[todo, rows], witness_a[todo, rows], radius)
+        out[todo[hit]] = True
+        todo = todo[~hit]
+    return out
+
+
+def _witness(d2: np.ndarray, witness_a: np.ndarray, radius: float) -> np.ndarray:
+    """(C,) some witness a_i within radius of b, nearest to an interior sample of b."""
     m = _MARGIN * radius
     t = d2.shape[2]
     j = d2.argmin(axis=2)
     near = np.sqrt(np.take_along_axis(d2, j[..., None], axis=2)[..., 0])
     ends = np.sqrt(np.minimum(d2[:, :, 0], d2[:, :, -1]))
     ok = (j > 0) & (j < t - 1) & (near <= radius - m) & (near + m < ends) & witness_a
-    return ok.any(axis=1) & tame_b
+    return ok.any(axis=1)
 
 
 def _line_flags(lines: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(K, S) witness samples (farther than 2 margins from both end points) and (K,) tame
     lines (positive length, no join that (nearly) reverses: cosine of the turn > -0.99)."""
-    m = _MARGIN * radius
-    to_ends = np.minimum(
-        np.linalg.norm(lines - lines[:, :1], axis=2), np.linalg.norm(lines - lines[:, -1:], axis=2)
-    )
-    d = np.diff(lines, axis=1)
-    length = np.sqrt((d * d).sum(axis=2)).sum(axis=1)
-    tame = (length > 0) & (_turn_cosines(lines).min(axis=1, initial=1.0) > -0.99)
-    return to_ends > 2 * m, tame
+    m2 = (2 * _MARGIN * radius) ** 2
+    e0, e1 = lines - lines[:, :1], lines - lines[:, -1:]
+    r0 = (e0 * e0).sum(axis=2)
+    witness = (r0 > m2) & ((e1 * e1).sum(axis=2) > m2)
+    positive = r0.max(axis=1) > 0  # some point differs from the first: positive length
+    return witness, positive & (_turn_cosines(lines).min(axis=1, initial=1.0) > -0.99)
 
 
 def _pair_kernel(
