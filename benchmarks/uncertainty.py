@@ -27,7 +27,9 @@ Prints one JSON object to stdout:
      "load_avg": [before, after]}
 
 Usage: ``python benchmarks/uncertainty.py [--rounds 9] [--full-rounds 3] [--batch 8192]
-[--threads T]`` (T defaults to $OMP_NUM_THREADS, else the CPUs this process may use).
+[--threads T]``. T defaults to $OMP_NUM_THREADS, else 1: one thread measures the work itself
+and stays comparable on a shared machine, where two or more threads oversubscribed by other
+jobs mostly measure the waits at OpenMP barriers (small ops suffer most).
 """
 
 from __future__ import annotations
@@ -150,9 +152,9 @@ def run_case(batch: int, dim: int, rank: int, rounds: int, full_rounds: int) -> 
 
 
 def default_threads() -> int:
-    """$OMP_NUM_THREADS when set, else the number of CPUs this process may run on."""
+    """$OMP_NUM_THREADS when set to a positive integer, else 1."""
     env = os.environ.get("OMP_NUM_THREADS", "")
-    return int(env) if env.isdigit() and int(env) > 0 else len(os.sched_getaffinity(0))
+    return int(env) if env.isdigit() and int(env) > 0 else 1
 
 
 def main() -> None:
@@ -160,7 +162,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8192, help="elements per batch B")
     parser.add_argument("--rounds", type=int, default=9, help="timed rounds (lrpd, lowrank)")
     parser.add_argument("--full-rounds", type=int, default=3, help="timed rounds (full MVN)")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch intra-op threads ($OMP_NUM_THREADS or 1)"
+    )
     args = parser.parse_args()
     threads = args.threads or default_threads()
     torch.set_num_threads(threads)
