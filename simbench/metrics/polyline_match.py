@@ -66,25 +66,24 @@ def resample_many(polylines: Sequence[np.ndarray] | np.ndarray, n: int = EVAL_PO
     """Resample each polyline (P_i, 2), P_i >= 2, to `n` points: (K, n, 2) float64, metres.
 
     Equal to shapely's `LineString(p).interpolate(d)` at `d = linspace(0, length, n)` bit for
-    bit (MapTR's resampling); vectorised over polylines with the same number of points. A
+    bit (MapTR's resampling), vectorised over polylines with the same number of points. A
     zero-length polyline gives `n` copies of its first point.
     """
     out = np.zeros((len(polylines), n, 2))
     if isinstance(polylines, np.ndarray) and polylines.ndim == 3:
-        groups = {polylines.shape[1]: np.arange(len(polylines))}
-        arrays: Sequence[np.ndarray] | np.ndarray = polylines
-    else:
-        arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polylines]
-        groups = {}
-        for k, a in enumerate(arrays):
-            groups.setdefault(len(a), []).append(k)
-    for p, idx in groups.items():
-        if len(idx) == 0:
-            continue
-        if p < 2:
-            raise ValueError(f"polyline {int(idx[0])} has {p} point(s); at least 2 are needed")
-        pts = np.stack([arrays[i] for i in idx]).astype(np.float64, copy=False)
-        out[np.asarray(idx)] = _resample_group(pts, n)
+        if len(polylines) and polylines.shape[1] < 2:
+            raise ValueError(f"polylines have {polylines.shape[1]} point(s); at least 2 are needed")
+        if len(polylines):
+            out[:] = _resample_group(polylines.astype(np.float64, copy=False), n)
+        return out
+    arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polylines]
+    groups: dict[int, list[int]] = {}
+    for k, a in enumerate(arrays):
+        if len(a) < 2:
+            raise ValueError(f"polyline {k} has {len(a)} point(s); at least 2 are needed")
+        groups.setdefault(len(a), []).append(k)
+    for idx in groups.values():
+        out[np.asarray(idx)] = _resample_group(np.stack([arrays[i] for i in idx]), n)
     return out
 
 
