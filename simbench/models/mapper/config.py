@@ -38,6 +38,8 @@ class ModelConfig:
         covariance may not claim a precision the sensor never had.
     factor_bound: |L_ij| <= factor_bound metres for lrpd (L = b·tanh(raw / b)), so the
         low-rank part cannot grow without bound to explain mean errors.
+    factor_init: standard deviation (m) of lrpd's initial factor entries (0: L starts at
+        ≈ 0, a saddle of the NLL whose gradient in L vanishes there).
     bev: the metric range the raster covers; point means are produced in it.
     """
 
@@ -59,6 +61,7 @@ class ModelConfig:
     proposals: Literal["observation", "none"] = "observation"
     min_std: float = 0.03
     factor_bound: float = 5.0
+    factor_init: float = 0.0
     bev: BevRange = field(default_factory=BevRange)
 
     def __post_init__(self) -> None:
@@ -93,6 +96,7 @@ class ModelConfig:
         check_choice("model.proposals", self.proposals, ("observation", "none"))
         check_range("model.min_std", self.min_std, 1e-4, 10.0)
         check_range("model.factor_bound", self.factor_bound, 1e-3, 1e3)
+        check_range("model.factor_init", self.factor_init, 0.0, 10.0)
         # Resolve the head name now so a typo fails at load time, naming the known heads.
         from simbench.models.mapper.heads import head_class
 

@@ -299,9 +299,13 @@ class Mapper(nn.Module):
         if self.n_extra > 0:
             self.unc_point = nn.Linear(d + 2, _UNC_POINT_CHANNELS)
             self.unc_head = _mlp(n * _UNC_POINT_CHANNELS + d, d, self.n_extra)
-            # Start near zero raw parameters (unit scales, no low-rank part).
+            # Start near zero raw parameters (unit scales, no low-rank part) ...
             nn.init.normal_(self.unc_head[-1].weight, std=1e-3)
             nn.init.zeros_(self.unc_head[-1].bias)
+            if cfg.head == "lrpd" and cfg.factor_init > 0:
+                # ... or with a random factor, away from the NLL's saddle at L = 0.
+                with torch.no_grad():
+                    self.unc_head[-1].bias[2 * n :].normal_(0.0, cfg.factor_init)
         lo = torch.tensor([cfg.bev.x_min, cfg.bev.y_min])
         size = torch.tensor(cfg.bev.size)
         self.register_buffer("bev_lo", lo, persistent=False)
