@@ -38,13 +38,17 @@ def _inputs(
     return mean, diag, factor, x
 
 
-def _ours(mean: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, x: torch.Tensor):
+def _ours(
+    mean: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, x: torch.Tensor
+) -> list[torch.Tensor]:
     leaves = [t.clone().requires_grad_() for t in (mean, diag, factor)]
     lp = LRPDGauss(*leaves, kappa=1.0).log_prob(x)
     return [lp.detach(), *torch.autograd.grad(lp.sum(), leaves)]
 
 
-def _torch_lowrank(mean: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, x: torch.Tensor):
+def _torch_lowrank(
+    mean: torch.Tensor, diag: torch.Tensor, factor: torch.Tensor, x: torch.Tensor
+) -> list[torch.Tensor]:
     m, d, f = (t.clone().requires_grad_() for t in (mean, diag, factor))
     lp = LowRankMultivariateNormal(m, cov_factor=f, cov_diag=d).log_prob(x)
     return [lp.detach(), *torch.autograd.grad(lp.sum(), [m, d, f])]
