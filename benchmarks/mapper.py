@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def synthetic_batch(cfg, batch_size: int, elements: int, gen: torch.Generator) -> dict:
-    """Random rasters and straight GT polylines in the BEV range (timing only)."""
+    """Random rasters, straight GT polylines in the BEV range and their observation (the GT
+    plus 0.1 m noise: the mapper's proposals), for timing only."""
     m = cfg.model
     lo = torch.tensor([m.bev.x_min, m.bev.y_min])
     size = torch.tensor(m.bev.size)
@@ -45,12 +46,18 @@ def synthetic_batch(cfg, batch_size: int, elements: int, gen: torch.Generator) -
     raster = (
         torch.rand(batch_size, m.in_channels, m.raster_height, m.raster_width, generator=gen) > 0.97
     ).float()
+    classes = torch.randint(0, m.num_classes, (batch_size, elements), generator=gen)
+    every = torch.ones(batch_size, elements, dtype=torch.bool)
     return {
         "raster": raster,
-        "gt_classes": torch.randint(0, m.num_classes, (batch_size, elements), generator=gen),
+        "gt_classes": classes,
         "gt_points": points,
-        "gt_closed": torch.zeros(batch_size, elements, dtype=torch.bool),
-        "gt_mask": torch.ones(batch_size, elements, dtype=torch.bool),
+        "gt_closed": torch.zeros_like(every),
+        "gt_mask": every,
+        "obs_classes": classes,
+        "obs_points": points + 0.1 * torch.randn(points.shape, generator=gen),
+        "obs_visible": torch.ones(batch_size, elements, m.num_points, dtype=torch.bool),
+        "obs_mask": every,
         "frame_id": [str(i) for i in range(batch_size)],
     }
 
@@ -78,12 +85,12 @@ def main() -> None:
     # Inference, one thread, one frame.
     torch.set_num_threads(1)
     model.eval()
-    frame = synthetic_batch(cfg, 1, 18, gen)["raster"]
+    frame = synthetic_batch(cfg, 1, 18, gen)
     times, cpu_times = [], []
     with torch.no_grad():
         for i in range(args.rounds + 5):
             tic, cpu_tic = time.perf_counter(), time.thread_time()
-            model(frame)
+            model.forward_batch(frame)
             if i >= 5:
                 times.append(time.perf_counter() - tic)
                 cpu_times.append(time.thread_time() - cpu_tic)
@@ -99,7 +106,7 @@ def main() -> None:
     step_times, step_cpu = [], []
     for i in range(args.steps + 2):
         tic, cpu_tic = time.perf_counter(), time.process_time()
-        outputs = model(batch["raster"])
+        outputs = model.forward_batch(batch)
         loss = mapper_loss(model, outputs, batch, cfg.loss, kappa=1.0)["total"]
         opt.zero_grad()
         loss.backward()
