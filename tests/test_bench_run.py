@@ -12,7 +12,7 @@ import pytest
 
 from simbench.bench import stages
 from simbench.bench.journal import JOURNAL_NAME
-from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, get_preset
+from simbench.bench.presets import HEADS, TABLE2_VARIANTS, get_preset
 from simbench.bench.reference import REFERENCE_FILE
 from simbench.bench.report import REPORT_KEYS, validate_report
 from simbench.bench.runner import BenchPlan, run_bench
@@ -79,7 +79,8 @@ def test_report_schema_and_content(first_run) -> None:
 
 def test_reference_checkpoints_are_complete(first_run) -> None:
     root, result = first_run
-    names = [f"mapper-{h}" for h in HEADS] + [f"predictor-{v}" for v in PREDICTION_VARIANTS]
+    # every predictor of Table II, the no-map one included
+    names = [f"mapper-{h}" for h in HEADS] + [f"predictor-{v}" for v in TABLE2_VARIANTS]
     assert sorted(p.name for p in result.references) == sorted(names)
     for name in names:
         ref = root / "reference" / "test" / name
