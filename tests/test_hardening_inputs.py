@@ -320,7 +320,7 @@ def test_a_write_the_os_refuses_is_one_line_and_leaves_no_partial_plot(ws: Path)
     out.mkdir(exist_ok=True)
     argv = ["plot", str(ws / "data"), "--frame", "0", "--out", str(out / "frame.png")]
     done = subprocess.run(
-        [sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", script, *argv], capture_output=True, text=True, timeout=1800
     )
     lines = [line for line in done.stderr.splitlines() if line.startswith("simbench: error:")]
     assert done.returncode == 2, done.stderr

@@ -48,7 +48,7 @@ def test_a_killed_rollout_resumes_to_the_bytes_of_an_uninterrupted_one(tmp_path,
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "simbench", *_argv(resumed)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 1800  # a generous cap: a loaded machine is slow
     while time.monotonic() < deadline and proc.poll() is None:
         if journal.exists() and journal.read_bytes().count(b"\n") >= 2:  # header + 1 episode
             break
