@@ -55,6 +55,29 @@ def run(cmd: list[str]) -> str:
     return done.stdout
 
 
+def dataset(preset: str, out: Path, scenes: int, seed: int, workers: int) -> str:
+    """`out`, generated from scenario `preset` unless it already holds a dataset."""
+    if not (out / "manifest.json").is_file():
+        run(["simbench", "generate", "--scenario", preset, "--out", str(out),
+             "--scenes", str(scenes), "--seed", str(seed), "--workers", str(workers)])  # fmt: skip
+    return str(out)
+
+
+def train_and_eval_mapper(job: dict[str, Any], *eval_args: str) -> dict[str, Any]:
+    """Train job["config"] on job["train"] into job["out"] (resuming a checkpointed run) and
+    return `simbench eval mapper` on job["val"]; cached in <out>/val_eval.json."""
+    out = Path(job["out"])
+
+    def train_and_eval() -> dict[str, Any]:
+        resume = ["--resume"] if (out / "checkpoints").is_dir() else []
+        run(["simbench", "train", "mapper", "--config", job["config"], "--data", job["train"],
+             "--out", str(out), "--seed", str(job["seed"]), "--quiet", *resume])  # fmt: skip
+        return json.loads(run(["simbench", "eval", "mapper", str(out), "--data", job["val"],
+                               "--json", *eval_args]))  # fmt: skip
+
+    return cached_json(out / "val_eval.json", train_and_eval)
+
+
 def cached_json(path: Path, compute: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     """The JSON at `path`, or `compute()`'s result written there (so finished runs are reused)."""
     if path.is_file():

@@ -32,7 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from _experiment import cached_json, run, spread, write_config
+from _experiment import cached_json, dataset, spread, train_and_eval_mapper, write_config
 
 from simbench.cli_args import parse_param
 
@@ -54,24 +54,8 @@ VARIANTS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
 COLUMNS = ("mAP", "nll", "cov_only_nll", "coverage90", "ks", "energy_score", "mean_error_to_noise")
 
 
-def dataset(preset: str, out: Path, scenes: int, seed: int, workers: int) -> str:
-    if not (out / "manifest.json").is_file():
-        run(["simbench", "generate", "--scenario", preset, "--out", str(out),
-             "--scenes", str(scenes), "--seed", str(seed), "--workers", str(workers)])  # fmt: skip
-    return str(out)
-
-
 def one_run(job: dict[str, Any]) -> dict[str, Any]:
-    out = Path(job["out"])
-
-    def train_and_eval() -> dict[str, Any]:
-        resume = ["--resume"] if (out / "checkpoints").is_dir() else []
-        run(["simbench", "train", "mapper", "--config", job["config"], "--data", job["train"],
-             "--out", str(out), "--seed", str(job["seed"]), "--quiet", *resume])  # fmt: skip
-        return json.loads(run(["simbench", "eval", "mapper", str(out), "--data", job["val"],
-                               "--json", "--no-reference"]))  # fmt: skip
-
-    return cached_json(out / "val_eval.json", train_and_eval)
+    return train_and_eval_mapper(job, "--no-reference")
 
 
 def values(result: dict[str, Any]) -> dict[str, float | None]:
