@@ -298,3 +298,21 @@ def test_exported_maps_give_invariant_features(ws: Path) -> None:
     s_t, s_n = est.invariant[..., 0], est.invariant[..., 1]
     total = np.trace(est.point_cov, axis1=-2, axis2=-1)  # the trace is rotation-invariant
     np.testing.assert_allclose(s_t**2 + s_n**2, total, rtol=1e-3, atol=1e-6)
+
+
+def test_damaged_weights_are_refused_by_their_checksum(run_gt: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from simbench.errors import DataError
+    from simbench.train.predictor import load_predictor
+
+    copy = tmp_path / "run"
+    shutil.copytree(run_gt, copy)
+    assert len(json.loads((copy / "train_summary.json").read_text())["sha256"]) == 64
+    load_predictor(copy)
+    weights = copy / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF  # a flipped bit in a tensor still parses as safetensors
+    weights.write_bytes(bytes(data))
+    with pytest.raises(DataError, match="sha256 mismatch"):
+        load_predictor(copy)

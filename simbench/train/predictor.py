@@ -41,6 +41,7 @@ from simbench.models.predictor.model import HiVTPredictor
 from simbench.train.checkpoint import (
     latest_checkpoint,
     save_checkpoint,
+    sha256_bytes,
     tensors_from_bytes,
     tensors_to_bytes,
 )
@@ -288,10 +289,24 @@ def _train(
         **last,
     }
     if ctx.is_main:
-        atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
-        atomic_write_json(out / "train_summary.json", summary)
+        data = tensors_to_bytes(model.state_dict())
+        atomic_write_bytes(out / "model.safetensors", data)
+        # The weights' checksum, checked on load as the mapper's is.
+        atomic_write_json(out / "train_summary.json", {**summary, "sha256": sha256_bytes(data)})
     ctx.barrier()  # the final model exists when any rank returns
     return summary
+
+
+def _recorded_sha256(run: Path) -> str | None:
+    """The weights' sha256 recorded by training (None for runs made before it was)."""
+    path = run / "train_summary.json"
+    if not path.is_file():
+        return None
+    try:
+        value = json.loads(path.read_text()).get("sha256")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+        raise DataError(f"{path} is corrupted: {exc}") from None
+    return value if isinstance(value, str) else None
 
 
 def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, dict[str, Any]]:
@@ -306,7 +321,11 @@ def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, 
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
         raise DataError(f"run config {cfg_path} is corrupted: {exc}") from None
     model = HiVTPredictor(cfg.model)
-    state = tensors_from_bytes(weights.read_bytes(), str(weights))
+    raw = weights.read_bytes()
+    expected = _recorded_sha256(run)
+    if expected is not None and sha256_bytes(raw) != expected:
+        raise DataError(f"{weights} is corrupted or truncated (sha256 mismatch)")
+    state = tensors_from_bytes(raw, str(weights))
     try:
         model.load_state_dict(state)
     except RuntimeError as exc:
