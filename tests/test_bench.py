@@ -297,3 +297,13 @@ def test_two_benches_never_share_an_out_directory(tmp_path: Path) -> None:
 
     with locked(tmp_path / "out"), pytest.raises(DataError, match="another `simbench bench`"):
         run_bench("test", tmp_path / "out", reference_root=tmp_path / "none", log=print)
+
+
+def test_prediction_rows_report_best_of_k_not_the_most_probable_mode() -> None:
+    from simbench.bench.report import _prediction_row
+
+    cell = {"ego": 1.0, "all": 2.0}
+    worse = {"ego": 5.0, "all": 6.0}
+    r = {"minADE1": worse, "minADE6": cell, "minFDE1": worse, "minFDE6": cell, "MR": cell}
+    row = _prediction_row(r)
+    assert row["minADE6"] == cell and row["minFDE6"] == cell

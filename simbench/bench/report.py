@@ -118,11 +118,17 @@ def _reference_row(obs: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _best_of_k_key(r: dict[str, Any], stem: str) -> str:
+    """The best-of-K key (e.g. minADE6) of a prediction result: the largest K present, so
+    that the most-probable-mode metric (minADE1) is never reported as minADE6."""
+    ks = [int(k[len(stem) :]) for k in r if k.startswith(stem) and k[len(stem) :].isdigit()]
+    return f"{stem}{max(ks)}"
+
+
 def _prediction_row(r: dict[str, Any]) -> dict[str, Any]:
     # K is in the key (minADE6); constant velocity has one mode, so its min over K modes is
     # its single-mode error, whatever K its table is keyed with.
-    ade = next(k for k in r if k.startswith("minADE"))
-    fde = next(k for k in r if k.startswith("minFDE"))
+    ade, fde = _best_of_k_key(r, "minADE"), _best_of_k_key(r, "minFDE")
     return {
         "minADE6": {w: number(r[ade][w]) for w in ("ego", "all")},
         "minFDE6": {w: number(r[fde][w]) for w in ("ego", "all")},
