@@ -17,6 +17,7 @@ import simbench.env  # noqa: F401  (registers the ids)
 from simbench.env.errors import EpisodeStateError, SimulatorError
 from simbench.errors import ConfigError
 from simbench.traffic.sumo_connection import SumoStartError, start_sumo
+from tests.test_env import SMALL as ENV_SMALL
 
 # The issue's reproduction: one reset and 14 hard-steering actions killed the process (139).
 ISSUE_SEED = 1372105830515543087
@@ -36,17 +37,8 @@ ISSUE_ACTIONS = [
     [0.05927324667572975, 0.5],
     [0.3568049371242523, 0.5],
 ]
-SMALL = {
-    "road_source": "procedural",
-    "road_params": {"num_blocks": 2},
-    "road_seed": 0,
-    "episode_s": 1.0,
-    "traffic": {"warmup_s": 3.5, "insertion_rate": 1.0},
-    "max_agents": 4,
-    "max_map_elements": 8,
-    "map_rank": 2,
-    "num_modes": 2,
-}
+# test_env's small scenario, with 1 s episodes.
+SMALL = {**ENV_SMALL, "episode_s": 1.0}
 
 
 def _small(**traffic: object) -> gym.Env:
