@@ -145,3 +145,50 @@ def test_summary_pairs_skip_metrics_missing_in_either_episode() -> None:
     assert out["b"]["metrics"]["forecast_minADE"]["n"] == 2
     paired = out["b"]["paired_minus_a"]["forecast_minADE"]
     assert paired["n"] == 2 and paired["mean"] == -1.0  # (1 - 3) and (1 - 1), episode 0 dropped
+
+
+def _failing_first_starts(monkeypatch: pytest.MonkeyPatch, failures: int) -> list[int]:
+    """Make the SUMO backend's first `failures` starts fail as a dense network's do (every
+    traffic draw blocked); returns the list of start calls, for the assertions."""
+    from simbench.env.backend import SimulatorError
+    from simbench.env.sumo_backend import SumoBackend
+
+    calls: list[int] = []
+    real = SumoBackend.start
+
+    def start(self, *args, **kwargs):
+        calls.append(len(calls))
+        if len(calls) <= failures:
+            raise SimulatorError("no traffic draw out of 5 could start an episode (test)")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(SumoBackend, "start", start)
+    return calls
+
+
+def test_a_failed_first_reset_does_not_break_the_next_episode(monkeypatch):
+    # Issue 15: gymnasium's passive checker kept no data from the failed first reset, and the
+    # next episode's first step raised TypeError in it.
+    calls = _failing_first_starts(monkeypatch, failures=1)
+    spec = RolloutSpec(
+        variants=(("oracle", variant_config("oracle")),),
+        env_config={"scenario": "correlated", **TINY},
+        episodes=2,
+        seed=5,
+    )
+    rows = run_rollouts(spec, workers=1)
+    assert len(calls) == 2
+    assert "failed" in rows[0] and "failed" not in rows[1] and rows[1]["steps"] == 15
+    assert summarize(rows, spec)["failed_episodes"] == {"0": f"oracle: {rows[0]['failed']}"}
+
+
+def test_a_rollout_whose_every_episode_failed_is_a_one_line_error(monkeypatch, capsys, tmp_path):
+    _failing_first_starts(monkeypatch, failures=10)
+    argv = ["rollout", "--map-source", "oracle", "--episodes", "2", "--episode-s", "1.5"]
+    argv += ["--param", 'road_source="procedural"', "--param", "road_params={num_blocks = 2}"]
+    argv += ["--param", "traffic={warmup_s = 3.5, insertion_rate = 1.0}"]
+    out = tmp_path / "roll.json"
+    assert main([*argv, "--json", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("simbench: error: every episode failed (2 of 2)") and "\n" not in err
+    assert "episode 0 (oracle): no traffic draw" in err and not out.exists()

@@ -16,6 +16,7 @@ from simbench.env.rollout import (
     DEFAULT_VARIANTS,
     REPORTED,
     RolloutSpec,
+    check_not_all_failed,
     forecaster_config,
     format_table,
     jsonable,
@@ -68,6 +69,7 @@ def _rollout(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         journal=journal,
     )
+    check_not_all_failed(results)
     summary = {
         "scenario": args.scenario,
         "backend": args.backend,

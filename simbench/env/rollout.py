@@ -14,7 +14,9 @@ episodes (2000 resamples, seeded by the root seed), and the paired differences a
 baseline variant (``observation-iid`` when present, else the first) with their own bootstrap
 intervals over the per-episode differences. An episode whose simulator failed
 (`SimulatorError`) in any variant is recorded with the error and left out of every variant,
-so the comparison stays paired; ``failed_episodes`` lists them.
+so the comparison stays paired; ``failed_episodes`` lists them. The env of a failed episode
+is dropped and the next episode gets a fresh one. When every episode failed there is nothing
+to summarise: `check_not_all_failed` raises (``simbench rollout`` exits 2 with one line).
 """
 
 from __future__ import annotations
@@ -156,6 +158,9 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
             row.update(info["episode"])
         except SimulatorError as exc:  # the simulator failed: recorded, the run goes on
             row["failed"] = str(exc)
+            # A fresh env for the next episode: gymnasium's passive checker, whose first
+            # reset raised, would fail that episode's first step (it kept no reset data).
+            del _ENVS[key]
         except SimbenchError as exc:  # say which episode, so that it can be replayed
             raise type(exc)(f"episode {episode} (env seed {env_seed}), {name}: {exc}") from None
         finally:
@@ -163,6 +168,19 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
         row["wall_s"] = time.perf_counter() - start
         out.append(row)
     return out
+
+
+def check_not_all_failed(results: list[dict[str, Any]]) -> None:
+    """Raise `SimulatorError` when no episode of `results` ran in every variant: there is
+    nothing to summarise, and a summary of nothing must not look like a result."""
+    failed = [r for r in results if "failed" in r]
+    episodes = {r["episode"] for r in results}
+    if results and {r["episode"] for r in failed} == episodes:
+        first = failed[0]
+        raise SimulatorError(
+            f"every episode failed ({len(episodes)} of {len(episodes)}); the first, episode "
+            f"{first['episode']} ({first['variant']}): {first['failed']}"
+        )
 
 
 def _run_task(args: tuple[RolloutSpec, int]) -> list[dict[str, Any]]:
@@ -315,6 +333,7 @@ __all__ = [
     "REPORTED",
     "RolloutSpec",
     "bootstrap_ci",
+    "check_not_all_failed",
     "episode_seeds",
     "forecaster_config",
     "format_table",
