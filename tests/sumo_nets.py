@@ -81,21 +81,25 @@ def build_plain(workdir: Path) -> Path:
     return _convert(workdir, "plain", _cross_inputs(workdir, "plain"), NO_TURNAROUNDS)
 
 
+def narrow_lanes(src: Path, out: Path, width: float) -> Path:
+    """Copy the network `src` of `build_plain`'s lane width to `out` with every lane `width`
+    wide and the lane shapes unchanged: gaps of LANE_WIDTH_M - width between neighbours."""
+    narrowed, n = re.subn(
+        rf'(<lane [^>]*?width="){LANE_WIDTH_M:.2f}(")', rf"\g<1>{width:.2f}\2", src.read_text()
+    )
+    if n == 0:
+        raise AssertionError(f"no lane widths to narrow in {src}")
+    atomic_write_bytes(out, narrowed.encode())
+    return out
+
+
 def build_lane_gaps(workdir: Path) -> Path:
     """The base junction in the old net format's geometry: 3.2 m lanes whose centrelines are
     3.3 m apart, leaving 0.10 m gaps between neighbouring lanes (also between the two
     directions). Made by narrowing the lanes of `build_plain` in the .net.xml: netconvert
     itself always makes lanes touch."""
     plain = build_plain(workdir / "lane_gaps_src")
-    text = plain.read_text()
-    narrowed, n = re.subn(
-        rf'(<lane [^>]*?width="){LANE_WIDTH_M:.2f}(")', rf"\g<1>{OLD_LANE_WIDTH_M:.2f}\2", text
-    )
-    if n == 0:
-        raise AssertionError("no lane widths to narrow in the plain network")
-    out = workdir / "lane_gaps.net.xml"
-    atomic_write_bytes(out, narrowed.encode())
-    return out
+    return narrow_lanes(plain, workdir / "lane_gaps.net.xml", OLD_LANE_WIDTH_M)
 
 
 def build_uturn_dead_end(workdir: Path) -> Path:

@@ -11,11 +11,14 @@ Extraction rules (world frame, metres; SUMO lane shapes are lane centrelines):
 - ped_crossing: each pedestrian crossing lane buffered by half its width, closed.
 
 The drivable area is the union of the vehicle-lane polygons (centreline buffered by half the
-lane width, flat caps) and the junction shapes less their walking areas.
+lane width, flat caps) and the junction shapes less their walking areas. Gaps of up to
+0.3 m between neighbouring lanes of one carriageway (old-format nets space 3.2 m lanes
+3.3 m apart) are closed, and thin holes are dropped: no boundary inside a carriageway.
 """
 
 from __future__ import annotations
 
+import itertools
 import xml.sax
 from pathlib import Path
 from typing import Any
@@ -39,6 +42,9 @@ _SLIVER = 0.5
 # Opposite directions whose left borders are farther apart than this have a median between
 # them: the boundary outlines it, so no divider is drawn (metres, mean distance).
 _OPPOSITE_TOL = 0.3
+# Neighbouring lanes farther apart than this have a gap that _gap_fills closes (metres);
+# closer ones only miss each other by the 0.01 m rounding of SUMO's coordinates.
+_MIN_GAP = 0.03
 # Holes of the drivable area smaller than this are slivers, not blocks (square metres).
 _MIN_HOLE_AREA = 1.0
 _MIN_ELEMENT_LENGTH = 0.05
@@ -228,7 +234,10 @@ def _drivable_area(net: Any, vehicle_lanes: list[Any]) -> BaseGeometry:
     """Union of lane polygons and junction shapes less walking areas: (Multi)Polygon."""
     lines = np.array([LineString(_shape(ln)) for ln in vehicle_lanes], dtype=object)
     half = np.array([ln.getWidth() / 2 for ln in vehicle_lanes])
-    parts = list(shapely.buffer(lines, half, cap_style="flat", join_style="round", quad_segs=4))
+    polys = shapely.buffer(lines, half, cap_style="flat", join_style="round", quad_segs=4)
+    parts = list(polys)
+    by_id = {ln.getID(): (poly, ln) for ln, poly in zip(vehicle_lanes, polys, strict=True)}
+    parts += _gap_fills(net, by_id)
     walking = [
         p
         for e in net.getEdges(withInternal=True)
@@ -253,18 +262,72 @@ def _drivable_area(net: Any, vehicle_lanes: list[Any]) -> BaseGeometry:
     return _clean(area)
 
 
+def _gap_fills(net: Any, lanes_by_id: dict[str, tuple[BaseGeometry, Any]]) -> list[BaseGeometry]:
+    """Patches that close the gaps between the neighbouring lanes of one carriageway.
+
+    Old-format nets space 3.2 m lanes 3.3 m apart; the 0.10 m gaps (more or less, after
+    rounding) would leave thin holes where a divider belongs. Each pair of lanes that are
+    neighbours by index on one edge, and the innermost lanes of opposite edges, whose
+    polygons are at most _OPPOSITE_TOL apart (the rule that draws a divider between them)
+    get the morphological closing of their two polygons, with a radius of half their gap
+    plus _SEAL: it fills the gap and leaves their outer sides in place.
+    lanes_by_id: lane id -> (lane polygon, sumolib lane), for the vehicle lanes.
+    """
+    pairs: list[tuple[str, str]] = []
+    normal = [e for e in net.getEdges(withInternal=False) if e.getFunction() == ""]
+    by_nodes = {(e.getFromNode().getID(), e.getToNode().getID()): e for e in normal}
+    for edge in normal:
+        lanes = [
+            (i, ln.getID()) for i, ln in enumerate(edge.getLanes()) if ln.getID() in lanes_by_id
+        ]
+        pairs += [(a, b) for (i, a), (j, b) in itertools.pairwise(lanes) if j == i + 1]
+        opposite = by_nodes.get((edge.getToNode().getID(), edge.getFromNode().getID()))
+        if lanes and opposite is not None and opposite.getID() > edge.getID():
+            other = [ln.getID() for ln in opposite.getLanes() if ln.getID() in lanes_by_id]
+            if other:
+                pairs.append((lanes[-1][1], other[-1]))
+    fills = []
+    for a, b in pairs:
+        (pa, la), (pb, lb) = lanes_by_id[a], lanes_by_id[b]
+        gap = _lane_gap(_shape(la), la.getWidth(), _shape(lb), lb.getWidth())
+        if _MIN_GAP < gap <= _OPPOSITE_TOL:
+            radius = gap / 2 + _SEAL
+            both = shapely.union(pa, pb)
+            closed = both.buffer(radius, join_style="mitre").buffer(-radius, join_style="mitre")
+            fills.append(closed)
+    return fills
+
+
+def _lane_gap(a: np.ndarray, wa: float, b: np.ndarray, wb: float) -> float:
+    """Median gap (metres) between lanes with centrelines `a`, `b` and widths `wa`, `wb`:
+    the median distance of each centreline's vertices from the other centreline, less the
+    half widths. The median ignores the ends, where a lane of a bent edge sticks out."""
+    la, lb = LineString(a), LineString(b)
+    dist = np.concatenate(
+        [shapely.distance(shapely.points(a), lb), shapely.distance(shapely.points(b), la)]
+    )
+    return float(np.median(dist)) - (wa + wb) / 2
+
+
 def _clean(area: BaseGeometry) -> BaseGeometry:
-    """Drop sliver holes and collinear vertices; orient rings (exterior CCW)."""
+    """Drop sliver holes (small, or thin as a gap between lanes) and collinear vertices;
+    orient rings (exterior CCW)."""
     polys = []
     for p in shapely.get_parts(area):
         if not isinstance(p, Polygon) or p.area < _MIN_HOLE_AREA:
             continue
-        holes = [h for h in p.interiors if Polygon(h).area >= _MIN_HOLE_AREA]
+        holes = [h for h in p.interiors if not _is_sliver(Polygon(h))]
         polys.append(Polygon(p.exterior, holes).simplify(0.01))
     if not polys:
         return Polygon()
     geom = polys[0] if len(polys) == 1 else MultiPolygon(polys)
     return shapely.orient_polygons(geom)
+
+
+def _is_sliver(hole: Polygon) -> bool:
+    """Smaller than _MIN_HOLE_AREA, or thinner than _OPPOSITE_TOL on average: a strip of
+    width w and length L has 2 * area / perimeter = w * L / (L + w), about w."""
+    return hole.area < _MIN_HOLE_AREA or 2 * hole.area / hole.length < _OPPOSITE_TOL
 
 
 def _boundaries(area: BaseGeometry) -> list[MapElement]:
