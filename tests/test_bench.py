@@ -9,10 +9,16 @@ import pytest
 
 from simbench.bench.closed_loop import compact, map_source, shared_env_config, variant_env_config
 from simbench.bench.journal import JOURNAL_NAME, StageJournal, spec_hash
-from simbench.bench.presets import PRESETS, get_preset, public_presets
+from simbench.bench.presets import MAP_MATTERS_VARIANTS, PRESETS, get_preset, public_presets
 from simbench.bench.reference import first_difference, model_card
 from simbench.bench.report import number, validate_report
-from simbench.bench.stages import bench_scenario, derive_seed, mapper_config, predictor_config
+from simbench.bench.stages import (
+    bench_scenario,
+    derive_seed,
+    map_predictor_config,
+    mapper_config,
+    predictor_config,
+)
 from simbench.cli import main
 from simbench.env.rollout import REPORTED
 from simbench.errors import ConfigError, DataError, InputFileError
@@ -107,9 +113,18 @@ def test_configs_apply_the_preset_overrides() -> None:
     assert cfg.train.num_threads == p.threads
     pred = predictor_config(p, "lrpd", seed=7)
     assert pred.model.map_rank == cfg.model.rank  # the LRPD factor's columns must line up
-    assert pred.model.map_uncertainty == "lowrank"
+    # the Gaussian heads' maps enter through the gauge-invariant covariance features
+    assert pred.model.map_uncertainty == "invariant"
+    assert pred.model.map_encoder == "segments" and pred.model.lane_anchor
     assert predictor_config(p, "gt", seed=7).model.map_uncertainty == "none"
     assert pred.train.seed == 7
+    # the map-matters predictors: the preset's overrides, then their own
+    mm = map_predictor_config(p, "observation-diag", seed=7)
+    assert mm.model.map_uncertainty == "invariant"
+    assert mm.model.embed_dim == p.predictor_model["embed_dim"]
+    assert mm.model.max_agents == p.map_predictor_model["max_agents"]
+    assert mm.train.epochs == p.map_predictor_train["epochs"]
+    assert mm.train.seed == 7
 
 
 def test_bench_scenario_overrides_only_what_it_says() -> None:
@@ -121,6 +136,10 @@ def test_bench_scenario_overrides_only_what_it_says() -> None:
     assert sc.road.params["num_blocks"] == p.num_blocks
     base = bench_scenario(p, scenes=3, seed=11)
     assert base.noise["along_line"]["length_scale"] == 10.0  # the correlated scenario's ℓ
+    wide = bench_scenario(p, scenes=3, seed=11, bev=p.map_patch)
+    bev = wide.patch.bev
+    assert (bev.x_min, bev.x_max, bev.y_min, bev.y_max) == p.map_patch
+    assert wide.noise == base.noise and wide.road == base.road
 
 
 def test_derived_seeds_are_stable_and_distinct() -> None:
@@ -137,6 +156,7 @@ def _row(m_ap: float, nll: float | None) -> dict:
 
 def _report() -> dict:
     pm = {"ego": 1.0, "all": 2.0}
+    pt = {**pm, "turning": 3.0}
     loop = {"collision_rate": 0.0, "offroad_rate": 0.5, "score": 0.7, "episodes": 2}
     return {
         "mapping": {
@@ -159,6 +179,14 @@ def _report() -> dict:
         "prediction": {
             v: {"minADE6": pm, "minFDE6": pm, "MR": pm}
             for v in ("none", "gt", "det", "iid-laplace", "lrpd", "constant_velocity")
+        },
+        "map_matters": {
+            "rows": {
+                v: {"minADE6": dict(pt), "minFDE6": dict(pt)}
+                for v in (*MAP_MATTERS_VARIANTS, "gt-shift", "gt-wrong", "constant_velocity")
+            },
+            "gt_gain_percent": {"minADE6": dict(pt), "minFDE6": dict(pt)},
+            "count": {"ego": 3, "all": 9, "turning": 2},
         },
         "closed_loop": {v: dict(loop) for v in ("gt", "det", "iid-laplace", "lrpd")},
         "sweep": [{"length_scale": 0.0}],
@@ -190,6 +218,12 @@ def test_validate_report_accepts_the_schema_and_rejects_deviations() -> None:
     bad.append(r)
     r = _report()
     r["prediction"]["gt"]["MR"] = {"ego": 1.0}
+    bad.append(r)
+    r = _report()
+    del r["map_matters"]["rows"]["none"]  # Table II(a)'s no-map row too
+    bad.append(r)
+    r = _report()
+    r["map_matters"]["rows"]["gt"]["minADE6"]["turning"] = float("nan")
     bad.append(r)
     for r in bad:
         with pytest.raises(DataError, match="report.json schema"):

@@ -12,7 +12,7 @@ import pytest
 
 from simbench.bench import stages
 from simbench.bench.journal import JOURNAL_NAME
-from simbench.bench.presets import HEADS, TABLE2_VARIANTS, get_preset
+from simbench.bench.presets import HEADS, MAP_MATTERS_VARIANTS, TABLE2_VARIANTS, get_preset
 from simbench.bench.reference import REFERENCE_FILE
 from simbench.bench.report import REPORT_KEYS, validate_report
 from simbench.bench.runner import BenchPlan, run_bench
@@ -68,8 +68,16 @@ def test_report_schema_and_content(first_run) -> None:
     for row in report["sweep"]:
         assert set(row["closed_loop"]) == {"iid-laplace", "lrpd"}
         assert set(row["mapping"]) == set(HEADS)
+    block = report["map_matters"]
+    assert set(block["rows"]) == {
+        *MAP_MATTERS_VARIANTS,
+        "gt-shift",
+        "gt-wrong",
+        "constant_velocity",
+    }
+    assert block["count"]["all"] > 0 and block["rows"]["gt"]["minADE6"]["all"] > 0.0
     md = (report_dir / "report.md").read_text()
-    for title in ("Table I", "Table II", "Table III", "Sweep", "observation-lrpd"):
+    for title in ("Table I", "Table II", "Table II(a)", "Table III", "Sweep", "observation-lrpd"):
         assert title in md
     for png in ("samples.png", "sweep_nll.png", "sweep_forecast.png", "sweep_safety.png"):
         data = (report_dir / png).read_bytes()
@@ -79,8 +87,9 @@ def test_report_schema_and_content(first_run) -> None:
 
 def test_reference_checkpoints_are_complete(first_run) -> None:
     root, result = first_run
-    # every predictor of Table II, the no-map one included
+    # every predictor of Table II, the no-map one and Table II(a)'s included
     names = [f"mapper-{h}" for h in HEADS] + [f"predictor-{v}" for v in TABLE2_VARIANTS]
+    names += [f"predictor-map-{v}" for v in MAP_MATTERS_VARIANTS]
     assert sorted(p.name for p in result.references) == sorted(names)
     for name in names:
         ref = root / "reference" / "test" / name
@@ -94,8 +103,14 @@ def test_reference_checkpoints_are_complete(first_run) -> None:
         get_preset("test"), root / "plan", 0, "cpu", False, root / "reference", progress=False
     )
     assert sorted(plan.references) == sorted(names)
-    assert "data/train" not in plan.stages
+    assert "data/train" not in plan.stages and "data/map-train" not in plan.stages
     assert plan.stages["mapper/lrpd"].spec["kind"] == "reference"
+    # Remaking references reuses the ones whose recipe still matches: nothing to train.
+    remake = BenchPlan(
+        get_preset("test"), root / "remake", 0, "cpu", True, root / "reference", progress=False
+    )
+    assert sorted(remake.references) == sorted(names)
+    assert all(remake.stages[s].spec["kind"] == "reference" for s in ("predictor/map-gt",))
 
 
 def test_mismatched_or_damaged_reference_is_refused(first_run, tmp_path, capsys) -> None:

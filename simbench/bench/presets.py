@@ -27,14 +27,28 @@ PREDICTION_VARIANTS = ("gt", "det", "iid-laplace", "lrpd")
 # it does not drive). Its reference checkpoint is optional: trained when missing.
 NO_MAP = "none"
 TABLE2_VARIANTS = (NO_MAP, *PREDICTION_VARIANTS)
-# The predictor config each variant starts from: GT and det maps carry no uncertainty.
+# The predictor config each variant starts from: the lane-segment encoder with the
+# lane-following anchor (docs/prediction.md §6); GT and det maps carry no uncertainty, the
+# Gaussian heads' maps enter through the gauge-invariant covariance features.
 PREDICTOR_CONFIGS = {
-    "none": "predictor-det",
-    "gt": "predictor-det",
-    "det": "predictor-det",
-    "iid-laplace": "predictor-iid",
-    "lrpd": "predictor-lrpd",
+    "none": "predictor-segments",
+    "gt": "predictor-segments",
+    "det": "predictor-segments",
+    "iid-laplace": "predictor-segments-invariant",
+    "lrpd": "predictor-segments-invariant",
 }
+# Table II's "does the map matter" block: oracle maps on a patch that covers the 3 s future
+# (`Preset.map_patch`), each with its config and `--maps` source. No mapper is involved: the
+# mapper's raster is the scenario's patch, so these rows have their own datasets.
+MAP_MATTERS_VARIANTS = {
+    "none": ("predictor-segments", "none"),
+    "gt": ("predictor-segments", "gt"),
+    "observation": ("predictor-segments-invariant", "observation"),
+    "observation-diag": ("predictor-segments-invariant", "observation-diag"),
+}
+# The bird's-eye range of the map-matters datasets (x_min, x_max, y_min, y_max), metres: 71 %
+# of ego futures end beyond x = 30 m of the scenario's 60 × 30 m patch.
+MAP_PATCH = (-30.0, 70.0, -35.0, 35.0)
 # The closed-loop map source of each variant when the mapper is not in the loop: the
 # corruptor's observation reduced to the uncertainty that head can express.
 OBSERVATION_SOURCES = {
@@ -73,6 +87,9 @@ class Preset:
         thread is also the fastest for these small models on a busy 2-core machine).
     workers: processes for dataset generation (the bytes do not depend on it).
     eval_samples: draws per element for the mapper's energy score.
+    map_train_scenes / map_val_scenes: scenes of the map-matters datasets (patch `map_patch`,
+        see `MAP_MATTERS_VARIANTS`); map_predictor_train: [train] overrides of those
+        predictors (on top of predictor_train); map_predictor_model: their [model] overrides.
     budget: the wall-time target, for the report; note: a caveat the report prints.
     """
 
@@ -99,6 +116,13 @@ class Preset:
     threads: int = 2
     workers: int = 2
     eval_samples: int = 16
+    map_train_scenes: int = 32
+    map_val_scenes: int = 6
+    map_patch: tuple[float, float, float, float] = MAP_PATCH
+    map_predictor_model: dict[str, Any] = field(default_factory=lambda: {"max_agents": 32})
+    map_predictor_train: dict[str, Any] = field(
+        default_factory=lambda: {"epochs": 6, "warmup_steps": 50}
+    )
     note: str = ""
     hidden: bool = False
 
@@ -117,6 +141,11 @@ class Preset:
         check_choice(f"preset {self.name}: reference", self.reference, ("require", "optional"))
         check_range(f"preset {self.name}: threads", self.threads, 1, 1024)
         check_range(f"preset {self.name}: workers", self.workers, 1, 1024)
+        check_range(f"preset {self.name}: map_train_scenes", self.map_train_scenes, 1, 10**6)
+        check_range(f"preset {self.name}: map_val_scenes", self.map_val_scenes, 1, 10**6)
+        x0, x1, y0, y1 = self.map_patch
+        if not (x0 < 0.0 < x1 and y0 < 0.0 < y1):
+            raise ConfigError(f"preset {self.name}: map_patch {self.map_patch} must hold the ego")
 
     def models_seed(self, seed: int) -> int:
         """The seed of the models and their training data for bench seed `seed`."""
@@ -183,6 +212,7 @@ PRESETS: dict[str, Preset] = {
         mapper_train={"epochs": 4, "warmup_steps": 30},
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 10, "warmup_steps": 30},
+        map_train_scenes=24,
         note=_SMALL_NOTE,
         threads=1,
     ),
@@ -209,6 +239,9 @@ PRESETS: dict[str, Preset] = {
         },
         mapper_train={"epochs": 20, "batch_size": 32, "warmup_steps": 300},
         predictor_train={"epochs": 30},
+        map_train_scenes=200,
+        map_val_scenes=20,
+        map_predictor_train={"epochs": 30},
         threads=8,
         workers=8,
         eval_samples=32,
@@ -256,6 +289,10 @@ PRESETS: dict[str, Preset] = {
         threads=1,
         workers=1,
         eval_samples=2,
+        map_train_scenes=1,
+        map_val_scenes=1,
+        map_predictor_model={"max_agents": 4},
+        map_predictor_train={"epochs": 1},
         hidden=True,
     ),
 }
@@ -275,6 +312,8 @@ def public_presets() -> list[str]:
 
 __all__ = [
     "HEADS",
+    "MAP_MATTERS_VARIANTS",
+    "MAP_PATCH",
     "NO_MAP",
     "OBSERVATION_SOURCES",
     "PREDICTION_VARIANTS",

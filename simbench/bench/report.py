@@ -8,6 +8,9 @@
                             "ks_true", "ks_diagonal", "coverage90_true", "coverage90_diagonal"}},
      "prediction":  {variant: {"minADE6", "minFDE6", "MR"}}, each {"ego": x, "all": y},
                    (the sweep's rows have no "none": it evaluates map-based predictors)
+     "map_matters": {"rows": {row: {metric: {"ego", "all", "turning"}}},
+                     "gt_gain_percent": {"minADE6", "minFDE6"}: {set: %},
+                     "count": {set: agents}}   (Table II(a), `simbench.bench.map_matters`)
      "closed_loop": {variant: {"collision_rate", "offroad_rate", "score", "episodes"}},
      "sweep":       [{"length_scale", "observation_nll", "mapping", "prediction",
                       "closed_loop"}],
@@ -31,13 +34,21 @@ import math
 from pathlib import Path
 from typing import Any
 
+from simbench.bench import map_matters as mm
 from simbench.bench.closed_loop import BASELINE, SWEEP_VARIANTS
-from simbench.bench.presets import HEADS, PREDICTION_VARIANTS, TABLE2_VARIANTS, Preset
+from simbench.bench.presets import (
+    HEADS,
+    MAP_MATTERS_VARIANTS,
+    PREDICTION_VARIANTS,
+    TABLE2_VARIANTS,
+    Preset,
+)
 from simbench.errors import DataError
 from simbench.io import atomic_write_bytes, atomic_write_json
 
-REPORT_VERSION = 3  # 2: Table II has the no-map row; 3: proper scores and the observation rows
-EVALS = ("mapping", "prediction", "closed_loop", "sweep")
+# 2: Table II has the no-map row; 3: proper scores and the observation rows; 4: Table II(a)
+REPORT_VERSION = 4
+EVALS = ("mapping", "prediction", "map_matters", "closed_loop", "sweep")
 MAPPING_KEYS = (
     "mAP",
     "nll",
@@ -64,6 +75,7 @@ REPORT_KEYS = (
     "mapping",
     "mapping_reference",
     "prediction",
+    "map_matters",
     "closed_loop",
     "sweep",
     "preset",
@@ -170,6 +182,7 @@ def build_report(evals: dict[str, Any], preset: str, seed: int) -> dict[str, Any
         "mapping": {h: _mapping_row(mapping[h]) for h in HEADS},
         "mapping_reference": {"observation": _reference_row(mapping["observation"])},
         "prediction": _prediction_table(evals["prediction"]),
+        "map_matters": mm.report_block(evals["map_matters"], number),
         "closed_loop": {v: _closed_loop_row(loop["variants"][v]) for v in PREDICTION_VARIANTS},
         "sweep": sweep,
         "preset": preset,
@@ -209,6 +222,17 @@ def validate_report(report: dict[str, Any]) -> None:
         for k, cell in row.items():
             need(sorted(cell) == ["all", "ego"], f"prediction.{v}.{k} keys")
             need(all(is_num(x) for x in cell.values()), f"prediction.{v}.{k} values")
+    block = report["map_matters"]
+    need(sorted(block) == ["count", "gt_gain_percent", "rows"], "map_matters keys")
+    need(sorted(block["rows"]) == sorted(mm.ROWS), "map_matters rows")
+    for v, row in block["rows"].items():
+        for k, cell in row.items():
+            need(sorted(cell) == sorted(mm.SETS), f"map_matters.rows.{v}.{k} keys")
+            # null only for an agent set with no agent in it (no turning agent, say)
+            need(
+                all(is_num(x, nullable=block["count"][w] == 0) for w, x in cell.items()),
+                f"map_matters.rows.{v}.{k} values",
+            )
     need(sorted(report["closed_loop"]) == sorted(PREDICTION_VARIANTS), "closed_loop variants")
     for v, row in report["closed_loop"].items():
         need(sorted(row) == sorted(CLOSED_LOOP_KEYS), f"closed_loop.{v} keys")
@@ -228,6 +252,9 @@ def model_metrics(eval_dir: Path) -> dict[str, dict[str, Any]]:
         out[f"mapper-{h}"] = _mapping_row(mapping[h])
     for v in TABLE2_VARIANTS:
         out[f"predictor-{v}"] = prediction[v]
+    matters = mm.report_block(json.loads((eval_dir / "map_matters.json").read_text()), number)
+    for v in MAP_MATTERS_VARIANTS:
+        out[f"predictor-map-{v}"] = matters["rows"][v]
     return out
 
 
@@ -331,6 +358,7 @@ def markdown(
         r = report["prediction"][v]
         cells = [_f(r[k][w], 4) for w in ("ego", "all") for k in PREDICTION_KEYS]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    lines += mm.markdown(report["map_matters"], preset, _f)
     sources = loop["map_sources"]
     observation = any(s.startswith("observation") for s in sources.values())
     lines += [

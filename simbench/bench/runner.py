@@ -15,6 +15,7 @@ eval/mapping          eval/mapping.json          mappers, data/val
 eval/prediction       eval/prediction.json       predictors, maps/*/val, data/val
 eval/closed_loop      eval/closed_loop.json      predictors (+ mappers in the loop)
 eval/sweep            eval/sweep.json            mappers, predictors, maps/*/sweep-*, sweeps
+(map matters)         Table II(a)'s stages: `simbench.bench.map_matters`
 report                report/                    every eval stage, mappers, data/val
 ====================  =========================  =============================================
 """
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from simbench.bench import map_matters as mm
 from simbench.bench import stages as st
 from simbench.bench.journal import StageJournal, locked, spec_hash
 from simbench.bench.presets import (
@@ -48,7 +50,7 @@ from simbench.bench.reference import (
     write_reference,
 )
 from simbench.config import to_dict
-from simbench.errors import ConfigError
+from simbench.errors import ConfigError, DataError
 from simbench.executors import make_executor
 
 DEFAULT_OUT = "out/bench"
@@ -116,18 +118,7 @@ class BenchPlan:
         self.stages[stage.name] = stage
 
     def _dataset_stage(self, name: str, scenes: int, seed: int, ell: float | None) -> None:
-        scenario = st.bench_scenario(self.preset, scenes, seed, ell)
-        workers = self.preset.workers
-        self._add(
-            Stage(
-                name=f"data/{name}",
-                output=f"data/{name}",
-                spec=st.data_spec(scenario),
-                deps=(),
-                run=lambda work: st.generate(scenario, work, workers, self.progress, self.executor),
-                resumable=True,
-            )
-        )
+        self.add_dataset_stage(name, st.bench_scenario(self.preset, scenes, seed, ell))
 
     @property
     def sweep_names(self) -> list[tuple[float, str]]:
@@ -160,16 +151,16 @@ class BenchPlan:
                 "train_data": train_data,
                 "maps": maps,
             }
-        if not make_reference:
-            for name, recipe in self.recipes.items():
-                ref = find_reference(reference_root, p.name, name, recipe)
-                optional = name == f"predictor-{NO_MAP}"  # newer than some reference sets
-                if ref is None and p.reference == "require" and not optional:
-                    raise missing_reference_error(reference_root, p.name, name)
-                if ref is not None:
-                    self.references[name] = ref
-        needs_training = len(self.references) < len(self.recipes)
-        if needs_training:
+        mm.add_recipes(self)
+        for name, recipe in self.recipes.items():
+            ref = self._find_reference(reference_root, name, recipe, make_reference)
+            optional = name == f"predictor-{NO_MAP}"  # newer than some reference sets
+            if ref is None and p.reference == "require" and not optional and not make_reference:
+                raise missing_reference_error(reference_root, p.name, name)
+            if ref is not None:
+                self.references[name] = ref
+        main_models = [n for n in self.recipes if n not in mm.model_names()]
+        if any(name not in self.references for name in main_models):
             self._add(
                 Stage(
                     name="data/train",
@@ -192,6 +183,41 @@ class BenchPlan:
             self._model_stage(
                 f"predictor-{variant}", f"predictor/{variant}", self._train_predictor(variant)
             )
+        mm.plan_map_matters(self)
+
+    def _find_reference(
+        self, root: Path, name: str, recipe: dict[str, Any], make_reference: bool
+    ) -> Path | None:
+        """The reference of model `name` matching `recipe`. With `make_reference` a matching
+        one is reused (same recipe, same seed: the same weights) and a stale or damaged one
+        is retrained instead of refused."""
+        try:
+            return find_reference(root, self.preset.name, name, recipe)
+        except DataError:
+            if make_reference:
+                return None
+            raise
+
+    # --- what other planners (`simbench.bench.map_matters`) add stages with ----------------
+    def add(self, stage: Stage) -> None:
+        self._add(stage)
+
+    def add_dataset_stage(self, name: str, scenario: Any) -> None:
+        """Stage data/<name>: generate `scenario` (a `Scenario`)."""
+        workers = self.preset.workers
+        self._add(
+            Stage(
+                name=f"data/{name}",
+                output=f"data/{name}",
+                spec=st.data_spec(scenario),
+                deps=(),
+                run=lambda work: st.generate(scenario, work, workers, self.progress, self.executor),
+                resumable=True,
+            )
+        )
+
+    def add_model_stage(self, name: str, stage: str, train: Stage) -> None:
+        self._model_stage(name, stage, train)
 
     def _model_stage(self, name: str, stage: str, train: Stage) -> None:
         ref = self.references.get(name)
@@ -442,7 +468,8 @@ def run_bench(
 ) -> BenchResult:
     """Run (or resume) the bench of `preset` in `out` with root `seed`; returns the report.
 
-    make_reference: train every model (ignoring references) and write them to
+    make_reference: train every model whose reference is missing or stale (one whose recipe
+    matches is reused: the same recipe and seed give the same weights) and write them all to
     `reference_root/<preset>/` with model cards. device: torch device of the mappers.
     executor: "local" or "ray" (``$RAY_ADDRESS``, else a local Ray instance) for dataset
     generation and closed-loop episodes, `simbench.executors`; the results do not depend on it.

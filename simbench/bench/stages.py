@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from simbench.bench.presets import PREDICTOR_CONFIGS, Preset
+from simbench.bench.presets import MAP_MATTERS_VARIANTS, PREDICTOR_CONFIGS, Preset
 from simbench.config import from_dict, replace, to_dict
 from simbench.io import atomic_write_json
 from simbench.models.mapper.config import MapperConfig, load_mapper_config, mapper_config_from_dict
@@ -32,11 +32,20 @@ def derive_seed(seed: int, label: str) -> int:
 
 # --- configs --------------------------------------------------------------------------------
 def bench_scenario(
-    preset: Preset, scenes: int, seed: int, length_scale: float | None = None
+    preset: Preset,
+    scenes: int,
+    seed: int,
+    length_scale: float | None = None,
+    bev: tuple[float, float, float, float] | None = None,
 ) -> Scenario:
     """The preset's scenario with `scenes` scenes, root `seed`, and optionally the along-line
-    noise length scale ℓ (metres) replaced."""
+    noise length scale ℓ (metres) and the patch's bird's-eye range (x_min, x_max, y_min,
+    y_max) replaced."""
     sc = load_scenario(preset.scenario)
+    if bev is not None:
+        x_min, x_max, y_min, y_max = bev
+        patch_bev = replace(sc.patch.bev, x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max)
+        sc = replace(sc, patch=replace(sc.patch, bev=patch_bev))
     traffic = dict(sc.traffic.params)
     if preset.scene_s is not None:
         traffic["duration_s"] = preset.scene_s
@@ -85,6 +94,17 @@ def predictor_config(preset: Preset, variant: str, seed: int) -> PredictorRunCon
     rank = mapper_config(preset, "lrpd").model.rank
     _merge(data, "model", {**preset.predictor_model, "map_rank": rank})
     _merge(data, "train", {**preset.predictor_train, "seed": seed})
+    return from_dict(PredictorRunConfig, data)
+
+
+def map_predictor_config(preset: Preset, variant: str, seed: int) -> PredictorRunConfig:
+    """The map-matters predictor of `variant` (`MAP_MATTERS_VARIANTS`): its config with the
+    preset's predictor overrides, then the map-matters ones, and `seed`."""
+    name, _ = MAP_MATTERS_VARIANTS[variant]
+    data = to_dict(load_predictor_config(MODELS_DIR / f"{name}.toml"))
+    data["name"] = f"predictor-map-{variant}"
+    _merge(data, "model", {**preset.predictor_model, **preset.map_predictor_model})
+    _merge(data, "train", {**preset.predictor_train, **preset.map_predictor_train, "seed": seed})
     return from_dict(PredictorRunConfig, data)
 
 
@@ -165,14 +185,25 @@ def evaluate_mappers(
     return out
 
 
-def evaluate_predictors(runs: dict[str, Path], data: Path, maps: dict[str, Path | str]):
-    """`evaluate_predictor` of every run on `data` with its maps: {variant: result}."""
+def evaluate_predictors(
+    runs: dict[str, Path],
+    data: Path,
+    maps: dict[str, Path | str],
+    perturbations: dict[str, dict[str, Any]] | None = None,
+):
+    """`evaluate_predictor` of every run on `data` with its maps: {variant: result}; plus,
+    for each `perturbations` entry {name: {"run": variant, **evaluate_predictor kwargs}},
+    that variant's run on perturbed maps under `name` (e.g. a map shifted by a lane width)."""
     from simbench.train.predictor import evaluate_predictor, load_predictor
 
     out = {}
     for variant, run in runs.items():
         model, cfg, record = load_predictor(run)
         out[variant] = evaluate_predictor(model, cfg, record, data, maps[variant])
+    for name, spec in (perturbations or {}).items():
+        kwargs = {k: v for k, v in spec.items() if k != "run"}
+        model, cfg, record = load_predictor(runs[spec["run"]])
+        out[name] = evaluate_predictor(model, cfg, record, data, maps[spec["run"]], **kwargs)
     return out
 
 
@@ -199,6 +230,7 @@ __all__ = [
     "evaluate_predictors",
     "export_maps",
     "generate",
+    "map_predictor_config",
     "mapper_config",
     "predictor_config",
     "train_mapper",
