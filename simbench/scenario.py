@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from simbench.config import check_range, from_dict, load_toml
+from simbench.config import check_range, from_dict, load_toml, replace
 from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
+from simbench.roads.source import road_source_path_params
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SCENARIO = "correlated"
@@ -136,5 +137,21 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
 
 
 def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
+    """The scenario of a TOML file or built-in name. The road source's file params
+    (`RoadSource.path_params`, e.g. `road.sumo.net_file`) given as relative paths are made
+    absolute against the scenario file's directory, so the scenario works from any cwd."""
     path = resolve_scenario_path(name_or_path)
-    return scenario_from_dict(load_toml(path), name=path.stem)
+    scenario = scenario_from_dict(load_toml(path), name=path.stem)
+    return _resolve_paths(scenario, path.resolve().parent)
+
+
+def _resolve_paths(scenario: Scenario, base: Path) -> Scenario:
+    params = dict(scenario.road.params)
+    for key in road_source_path_params(scenario.road.source):
+        value = params.get(key)
+        if isinstance(value, str) and value:
+            path = Path(value).expanduser()
+            params[key] = str(path if path.is_absolute() else base / path)
+    if params == scenario.road.params:
+        return scenario
+    return replace(scenario, road=RoadSection(scenario.road.source, params))

@@ -1,12 +1,26 @@
 """Road maps of real-city style networks (issue 15), on the self-built nets of
 tests/sumo_nets.py: lanes with gaps between them, caching of file networks, crops."""
 
+import shutil
+from pathlib import Path
+
+import numpy as np
 import pytest
 import shapely
 
-from simbench.roads import MapClass
+from simbench.cli import main
+from simbench.data.generate import generate_dataset, plan_shards, run_shard_job
+from simbench.data.manifest import fingerprint
+from simbench.data.pipeline import ScenePipeline
+from simbench.data.shard import file_sha256
+from simbench.errors import DataError
+from simbench.roads import MapClass, make_road_source
 from simbench.roads.sumo import read_net
+from simbench.scenario import load_scenario
 from tests.sumo_nets import LANE_WIDTH_M, build_plain, cached_net, narrow_lanes
+from tests.test_data_sources import PLUGIN
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _counts(road_map) -> dict[str, int]:
@@ -56,3 +70,99 @@ def test_a_median_wider_than_the_tolerance_stays_outlined(tmp_path):
     # The west arm runs along y = 0, between its two directions.
     assert not wide.drivable_area.contains(shapely.Point(-40.0, 0.0))
     assert read_net(plain).drivable_area.contains(shapely.Point(-40.0, 0.0))
+
+
+# --- file networks in scenarios: relative paths, the network's sha256 in the fingerprint --
+
+
+def _file_scenario_toml(net_file: str, scenes: int = 2) -> str:
+    return f"""
+name = "file-net"
+seed = 1
+[road]
+source = "sumo"
+[road.sumo]
+generator = "file"
+net_file = "{net_file}"
+[traffic]
+backend = "test-cv"
+[traffic.test-cv]
+duration_s = 6.0
+[dataset]
+scenes = {scenes}
+scenes_per_shard = 1
+"""
+
+
+def _scenario_with_net(tmp_path, tmp_path_factory, name: str = "plain") -> Path:
+    """tmp_path/scenarios/file.toml naming nets/net.net.xml relative to itself."""
+    nets = tmp_path / "scenarios" / "nets"
+    nets.mkdir(parents=True)
+    shutil.copy(cached_net(name, tmp_path_factory), nets / "net.net.xml")
+    toml = tmp_path / "scenarios" / "file.toml"
+    toml.write_text(_file_scenario_toml("nets/net.net.xml"))
+    return toml
+
+
+def test_a_relative_net_file_is_relative_to_the_scenario_file(
+    tmp_path, tmp_path_factory, monkeypatch
+):
+    toml = _scenario_with_net(tmp_path, tmp_path_factory)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    scenario = load_scenario(Path("..") / "scenarios" / "file.toml")
+    net_file = Path(scenario.road.params["net_file"])
+    assert net_file.is_absolute() and net_file == (tmp_path / "scenarios/nets/net.net.xml")
+    build = make_road_source("sumo", scenario.road.params).build(tmp_path, np.random.default_rng(0))
+    assert build.sumo_net_file == net_file
+    # Absolute paths are kept; other sources' params are left alone.
+    toml.write_text(_file_scenario_toml(str(net_file)))
+    assert load_scenario(toml).road.params["net_file"] == str(net_file)
+    assert load_scenario("correlated").road.params == {"num_blocks": 6}
+
+
+def test_the_example_city_scenario_builds_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    scenario = load_scenario(REPO / "scenarios" / "examples" / "city_net.toml")
+    assert Path(scenario.road.params["net_file"]).parent == REPO / "scenarios" / "examples"
+    pipeline = ScenePipeline(scenario)
+    road_map = pipeline.road_source.build(tmp_path, np.random.default_rng(0)).road_map
+    assert all(s["count"] > 0 for k, s in road_map.stats().items() if k != "ped_crossing")
+    assert list(pipeline.input_digests()) == ["road.sumo.net_file"]
+
+
+def test_built_in_scenarios_read_no_files_so_their_fingerprint_is_unchanged():
+    for name in ("correlated", "iid", "harsh", "calibration"):
+        pipeline = ScenePipeline(load_scenario(name))
+        assert pipeline.input_digests() == {}
+        fp = fingerprint(pipeline.resolved_config(), 0, pipeline.input_digests())
+        assert sorted(fp) == ["config", "root_seed", "schema_version", "simbench_version"]
+
+
+def test_the_fingerprint_holds_the_nets_sha256_and_a_changed_net_is_refused(
+    tmp_path, tmp_path_factory, capsys
+):
+    toml = _scenario_with_net(tmp_path, tmp_path_factory)
+    net = tmp_path / "scenarios" / "nets" / "net.net.xml"
+    out = tmp_path / "data"
+    scenario = load_scenario(toml)
+    report = generate_dataset(scenario, out, plugins=[PLUGIN], progress=False)
+    assert report.manifest["inputs"] == {"road.sumo.net_file": file_sha256(net)}
+    # Same file: the rerun reuses every shard. Another city under the same name: refused.
+    again = generate_dataset(scenario, out, plugins=[PLUGIN], progress=False)
+    assert again.reused == 2 and again.written == 0
+    shutil.copy(cached_net("lane_gaps", tmp_path_factory), net)
+    with pytest.raises(DataError, match=r"different inputs\.road\.sumo\.net_file \(the file's"):
+        generate_dataset(load_scenario(toml), out, plugins=[PLUGIN], progress=False)
+    code = main(["generate", "--scenario", str(toml), "--out", str(out), "--plugin", PLUGIN])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "net_file (the file's sha256)" in err[0]
+
+
+def test_a_net_that_changes_during_generation_fails_its_shard(tmp_path, tmp_path_factory):
+    toml = _scenario_with_net(tmp_path, tmp_path_factory)
+    scenario = load_scenario(toml)
+    (job, _) = plan_shards(scenario, tmp_path / "out", {"road.sumo.net_file": "0" * 64})
+    with pytest.raises(DataError, match="changed while the dataset was generated"):
+        run_shard_job(job)

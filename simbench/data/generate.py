@@ -16,7 +16,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +53,7 @@ class ShardJob:
     start: int
     stop: int
     out: str
+    inputs: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -78,10 +79,13 @@ def with_overrides(
     return scenario
 
 
-def plan_shards(scenario: Scenario, out: Path) -> list[ShardJob]:
+def plan_shards(
+    scenario: Scenario, out: Path, inputs: dict[str, str] | None = None
+) -> list[ShardJob]:
+    """The shard jobs; `inputs` are the input files' digests that each job checks first."""
     n, per = scenario.dataset.scenes, scenario.dataset.scenes_per_shard
     return [
-        ShardJob(scenario, j, start, min(start + per, n), str(out))
+        ShardJob(scenario, j, start, min(start + per, n), str(out), dict(inputs or {}))
         for j, start in enumerate(range(0, n, per))
     ]
 
@@ -89,6 +93,16 @@ def plan_shards(scenario: Scenario, out: Path) -> list[ShardJob]:
 def run_shard_job(job: ShardJob) -> ShardRecord:
     """Make, write and checksum one shard (runs in a worker, a Ray task or inline)."""
     pipeline = ScenePipeline(job.scenario)
+    if job.inputs:
+        # A file changed since the dataset began: its scenes would mix two networks.
+        now = pipeline.input_digests()
+        changed = sorted(k for k in job.inputs if now.get(k) != job.inputs[k])
+        if changed:
+            raise DataError(
+                f"{changed[0]} changed while the dataset was generated (sha256 "
+                f"{job.inputs[changed[0]][:12]}... -> {now.get(changed[0], '?')[:12]}...): "
+                "its scenes would mix two networks; use another --out directory or delete it"
+            )
     seed = job.scenario.seed
     keyframes = [kf for i in range(job.start, job.stop) for kf in pipeline.scene_keyframes(i, seed)]
     name = shard_name(job.index)
@@ -137,14 +151,15 @@ def generate_dataset(
     )
     import_plugins(plugins)
     pipeline = ScenePipeline(scenario)  # validates the whole scenario before touching disk
-    fp = fingerprint(pipeline.resolved_config(), scenario.seed)
+    inputs = pipeline.input_digests()
+    fp = fingerprint(pipeline.resolved_config(), scenario.seed, inputs)
     root = _prepare_dir(Path(out))
     with exclusive_dir(root, f"another `simbench generate` is writing to {root}"):
         _remove_stale_temp_files(root)
         previous = _previous_records(root, fp)
         journal = Journal.open(root, fp)
         previous.update(journal.records)
-        jobs = plan_shards(scenario, root.resolve())  # absolute: workers may run elsewhere
+        jobs = plan_shards(scenario, root.resolve(), inputs)  # absolute: workers may run elsewhere
         done: dict[int, ShardRecord] = {}
         for job in jobs:
             rec = previous.get(job.index)
@@ -168,7 +183,8 @@ def generate_dataset(
                     bar.update(rec.counts["scenes"])
             except ExecutorError as exc:
                 raise DataError(f"{exc}; rerun the same command to resume") from None
-        manifest = build_manifest(fp["config"], scenario.seed, [done[j.index] for j in jobs])
+        records = [done[j.index] for j in jobs]
+        manifest = build_manifest(fp["config"], scenario.seed, records, inputs)
         write_manifest(root, manifest)
         journal.remove()
     return GenerateReport(root, manifest, written=len(pending), reused=len(jobs) - len(pending))
@@ -212,8 +228,9 @@ def _previous_records(root: Path, fp: dict[str, Any]) -> dict[int, ShardRecord]:
     manifest = load_manifest(root)
     diff = fingerprint_difference(manifest, fp)
     if diff is not None:
+        what = f"{diff} (the file's sha256)" if diff.startswith("inputs.") else diff
         raise DataError(
-            f"{root} holds a dataset made with a different {diff}; "
+            f"{root} holds a dataset made with a different {what}; "
             "use another --out directory or delete it"
         )
     return {rec.index: rec for rec in shard_records(manifest)}

@@ -75,19 +75,29 @@ class ShardRecord:
             raise DataError(f"malformed shard record {d!r}: {exc}") from None
 
 
-def fingerprint(config: dict[str, Any], root_seed: int) -> dict[str, Any]:
-    """What makes two datasets the same: equal fingerprints give byte-identical shards."""
-    return {
+def fingerprint(
+    config: dict[str, Any], root_seed: int, inputs: dict[str, str] | None = None
+) -> dict[str, Any]:
+    """What makes two datasets the same: equal fingerprints give byte-identical shards.
+
+    inputs: sha256 of the files the config reads (e.g. {"road.sumo.net_file": digest}), kept
+    under "inputs" when there are any, so that a changed file is a different dataset.
+    """
+    fp = {
         "schema_version": SCHEMA_VERSION,
         "simbench_version": __version__,
         "root_seed": root_seed,
         "config": config,
     }
+    if inputs:
+        fp["inputs"] = dict(sorted(inputs.items()))
+    return fp
 
 
 def fingerprint_difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
-    """The first differing fingerprint key (versions and seed before the config), or None."""
-    for key in ("schema_version", "simbench_version", "root_seed", "config"):
+    """The first differing fingerprint key (versions and seed before the config and the
+    input files' digests), or None."""
+    for key in ("schema_version", "simbench_version", "root_seed", "config", "inputs"):
         diff = first_difference(old.get(key), new.get(key), key)
         if diff is not None:
             return diff
@@ -115,12 +125,15 @@ def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
 
 
 def build_manifest(
-    config: dict[str, Any], root_seed: int, shards: Sequence[ShardRecord]
+    config: dict[str, Any],
+    root_seed: int,
+    shards: Sequence[ShardRecord],
+    inputs: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     totals = {k: sum(s.counts[k] for s in shards) for k in COUNT_KEYS}
     totals["shards"] = len(shards)
     return {
-        **fingerprint(config, root_seed),
+        **fingerprint(config, root_seed, inputs),
         "totals": totals,
         "shards": [s.to_json() for s in sorted(shards, key=lambda s: s.index)],
     }

@@ -18,7 +18,8 @@ import numpy as np
 from simbench.config import from_dict, to_dict
 from simbench.data.agents import agent_window
 from simbench.data.keyframe import Keyframe
-from simbench.errors import ConfigError
+from simbench.data.shard import file_sha256
+from simbench.errors import ConfigError, InputFileError
 from simbench.perception.config import NoiseConfig
 from simbench.perception.corruptor import Corruptor
 from simbench.perception.raster import rasterize
@@ -97,6 +98,17 @@ class ScenePipeline:
         config["traffic"]["params"] = to_dict(self.backend.config)
         config["noise"] = to_dict(self.noise)
         return config
+
+    def input_digests(self) -> dict[str, str]:
+        """sha256 of each file the road is read from, keyed "road.<source>.<param>"; {} for
+        sources that make their roads. A missing file raises `InputFileError`."""
+        out = {}
+        for key, path in self.road_source.input_files().items():
+            name = f"road.{self.scenario.road.source}.{key}"
+            if not path.is_file():
+                raise InputFileError(f"{name} not found: {path}")
+            out[name] = file_sha256(path)
+        return out
 
     def simulate(self, scene_index: int, root_seed: int, workdir: Path) -> Scene:
         seeds = SceneSeeds.of(root_seed, scene_index)

@@ -33,11 +33,14 @@ class RoadSource(ABC):
     """Turns a validated config into a `RoadBuild`.
 
     Subclasses set `name` and `Config` (a frozen dataclass validated in `__post_init__`) and
-    register themselves with `@ROAD_SOURCES.register(name)`.
+    register themselves with `@ROAD_SOURCES.register(name)`. `path_params` names the params
+    that are file paths: `load_scenario` resolves relative ones against the directory of the
+    scenario file.
     """
 
     name: ClassVar[str]
     Config: ClassVar[type]
+    path_params: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: Any) -> None:
         self.config = config
@@ -46,6 +49,11 @@ class RoadSource(ABC):
     def from_params(cls, params: dict[str, Any]) -> RoadSource:
         """Build from a TOML table; unknown keys and bad values raise `ConfigError`."""
         return cls(from_dict(cls.Config, params, prefix=f"road.{cls.name}"))
+
+    def input_files(self) -> dict[str, Path]:
+        """The files whose contents decide the road (param name -> path), so that a dataset's
+        fingerprint can hold their sha256; none by default."""
+        return {}
 
     @abstractmethod
     def build(self, workdir: Path, rng: np.random.Generator) -> RoadBuild:
@@ -60,6 +68,13 @@ def make_road_source(name: str, params: dict[str, Any] | None = None) -> RoadSou
     """Look up `name` in the registry and build it from `params`."""
     _import_builtin_sources()
     return ROAD_SOURCES.get(name).from_params(params or {})
+
+
+def road_source_path_params(name: str) -> tuple[str, ...]:
+    """`path_params` of the road source `name`; () for a name that is not registered (the
+    error comes when the source is made)."""
+    _import_builtin_sources()
+    return ROAD_SOURCES.get(name).path_params if name in ROAD_SOURCES else ()
 
 
 def _import_builtin_sources() -> None:

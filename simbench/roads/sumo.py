@@ -37,7 +37,8 @@ class SumoRoadConfig:
     """The `[road.sumo]` table.
 
     generator: "grid" | "spider" | "random" (netgenerate) or "file" (read `net_file`).
-    net_file: path of a .net.xml (.gz) network, for generator "file".
+    net_file: path of a .net.xml (.gz) network, for generator "file"; in a scenario file, a
+        relative path is relative to the scenario file's directory.
     grid_number: junctions per direction; grid_x_number / grid_y_number override it per axis.
     grid_length: street length, metres; grid_x_length / grid_y_length override it per axis.
     spider_arm_number / spider_circle_number: axes and rings; spider_space_radius: ring
@@ -214,6 +215,11 @@ class SumoRoadSource(RoadSource):
 
     name = "sumo"
     Config = SumoRoadConfig
+    path_params = ("net_file",)
+
+    def input_files(self) -> dict[str, Path]:
+        c: SumoRoadConfig = self.config
+        return {"net_file": Path(c.net_file)} if c.generator == "file" else {}
 
     def build(self, workdir: Path, rng: np.random.Generator) -> RoadBuild:
         c: SumoRoadConfig = self.config
