@@ -14,7 +14,7 @@ from simbench.data.manifest import fingerprint
 from simbench.data.pipeline import ScenePipeline
 from simbench.data.shard import file_sha256
 from simbench.errors import DataError
-from simbench.roads import MapClass, make_road_source
+from simbench.roads import MapClass, make_road_source, sumo
 from simbench.roads.sumo import read_net
 from simbench.scenario import load_scenario
 from tests.sumo_nets import LANE_WIDTH_M, build_plain, cached_net, narrow_lanes
@@ -166,3 +166,23 @@ def test_a_net_that_changes_during_generation_fails_its_shard(tmp_path, tmp_path
     (job, _) = plan_shards(scenario, tmp_path / "out", {"road.sumo.net_file": "0" * 64})
     with pytest.raises(DataError, match="changed while the dataset was generated"):
         run_shard_job(job)
+
+
+def test_a_file_network_is_parsed_once_per_content(tmp_path, tmp_path_factory, monkeypatch):
+    net = tmp_path / "net.net.xml"
+    shutil.copy(cached_net("plain", tmp_path_factory), net)
+    calls = []
+    real = sumo.read_net
+    monkeypatch.setattr(sumo, "read_net", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    source = make_road_source("sumo", {"generator": "file", "net_file": str(net)})
+    first = source.build(tmp_path, np.random.default_rng(0)).road_map
+    second = source.build(tmp_path, np.random.default_rng(1)).road_map
+    assert len(calls) == 1 and second is not first
+    assert second.elements is first.elements and second.metadata == first.metadata
+    second.metadata["changed"] = True
+    assert "changed" not in source.build(tmp_path, np.random.default_rng(2)).road_map.metadata
+    # Other contents under the same path: read again, and the new map.
+    shutil.copy(cached_net("uturn_dead_end", tmp_path_factory), net)
+    third = source.build(tmp_path, np.random.default_rng(3)).road_map
+    assert len(calls) == 2 and _counts(third) != _counts(first)
+    assert _counts(third) == _counts(read_net(cached_net("uturn_dead_end", tmp_path_factory)))
