@@ -4,6 +4,7 @@ tests/sumo_nets.py: lanes with gaps between them, caching of file networks, crop
 import shutil
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import shapely
@@ -186,3 +187,50 @@ def test_a_file_network_is_parsed_once_per_content(tmp_path, tmp_path_factory, m
     third = source.build(tmp_path, np.random.default_rng(3)).road_map
     assert len(calls) == 2 and _counts(third) != _counts(first)
     assert _counts(third) == _counts(read_net(cached_net("uturn_dead_end", tmp_path_factory)))
+
+
+# --- `roads show` crops ---------------------------------------------------------------------
+
+
+def test_roads_show_crops_to_a_square_or_a_box(tmp_path, tmp_path_factory, capsys):
+    net = str(cached_net("traffic_light", tmp_path_factory))
+    square, wide = tmp_path / "square.png", tmp_path / "wide.png"
+    base = ["roads", "show", "--net", net]
+    # A negative number after an option needs "=", or argparse takes it for an option.
+    assert main([*base, "--center=-40,0", "--radius", "15", "--out", str(square)]) == 0
+    assert main([*base, "--bbox", "0,-10,100,15", "--out", str(wide)]) == 0
+    # The figure has the crop's proportions (10 in wide at 120 dpi, height >= 0.3 of it).
+    assert plt.imread(square).shape[:2] == (1200, 1200)
+    assert plt.imread(wide).shape[:2] == (360, 1200)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["square.png", "wide.png"]
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--center", "1,2,3"], "--center must be X,Y"),
+        (["--center", "a,b"], "--center must be X,Y"),
+        (["--center", "0,nan"], "--center must be X,Y"),
+        (["--center", "0,0", "--radius", "-5"], "--radius must be a positive"),
+        (["--center", "0,0", "--radius", "nan"], "--radius must be a positive"),
+        (["--radius", "5"], "--radius needs --center"),
+        (["--bbox", "0,0,10"], "--bbox must be XMIN,YMIN,XMAX,YMAX"),
+        (["--bbox", "10,0,0,10"], "XMIN < XMAX"),
+        (["--bbox", "0,0,1,1", "--center", "0,0"], "either --bbox or --center"),
+        (["--center", "5000,5000", "--radius", "10"], "the crop lies outside the map"),
+        (["--radius", "x"], "invalid float value"),
+    ],
+)
+def test_roads_show_rejects_bad_crops_in_one_line(
+    args, message, tmp_path, tmp_path_factory, capsys
+):
+    out = tmp_path / "crop.png"
+    net = str(cached_net("plain", tmp_path_factory))
+    try:
+        code = main(["roads", "show", "--net", net, *args, "--out", str(out)])
+    except SystemExit as exc:  # argparse's own errors (a --radius that is no number)
+        code = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert not list(tmp_path.iterdir())

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from simbench.cli_args import (
     add_seed,
@@ -17,9 +19,12 @@ from simbench.cli_args import (
     params_from_args,
     parse_pose,
 )
+from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
 from simbench.roads.source import RoadBuild, make_road_source
 from simbench.scenario import load_scenario
+
+DEFAULT_CROP_RADIUS_M = 50.0
 
 
 def _add_source_args(p: argparse.ArgumentParser) -> None:
@@ -41,6 +46,10 @@ def build_from_args(args: argparse.Namespace, workdir: Path) -> RoadBuild:
         source, params = scenario.road.source, dict(scenario.road.params)
     if args.source:
         source = args.source
+    elif args.net or args.generator:
+        source = "sumo"  # the options only sumo has
+    elif args.env:
+        source = "highway"
     if args.generator:
         params["generator"] = args.generator
     if args.net:
@@ -63,16 +72,54 @@ def _with_workdir(args: argparse.Namespace, fn):
         return fn(Path(tmp))
 
 
+def _numbers(text: str, count: int, what: str) -> tuple[float, ...]:
+    """`count` finite comma-separated numbers, else a one-line `ConfigError`."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{what}, got {text!r}")
+    return values
+
+
+def crop_from_args(args: argparse.Namespace) -> tuple[float, float, float, float] | None:
+    """The (x_min, y_min, x_max, y_max) window of `--center X,Y --radius R` or `--bbox`, in
+    world metres; None for the whole map."""
+    if args.bbox is not None and (args.center is not None or args.radius is not None):
+        raise ConfigError("give either --bbox or --center/--radius, not both")
+    if args.bbox is not None:
+        x0, y0, x1, y1 = _numbers(args.bbox, 4, "--bbox must be XMIN,YMIN,XMAX,YMAX in metres")
+        if not (x0 < x1 and y0 < y1):
+            raise ConfigError(f"--bbox needs XMIN < XMAX and YMIN < YMAX, got {args.bbox!r}")
+        return x0, y0, x1, y1
+    if args.center is None:
+        if args.radius is not None:
+            raise ConfigError("--radius needs --center X,Y")
+        return None
+    x, y = _numbers(args.center, 2, "--center must be X,Y in metres")
+    radius = DEFAULT_CROP_RADIUS_M if args.radius is None else args.radius
+    if not (math.isfinite(radius) and radius > 0):
+        raise ConfigError(f"--radius must be a positive number of metres, got {radius:g}")
+    return x - radius, y - radius, x + radius, y + radius
+
+
 def _show(args: argparse.Namespace) -> int:
     from simbench.roads.plot import plot_road_map
 
     out = output_path(args.out, ".png")
     pose = np.array(parse_pose(args.ego)) if args.ego else None
+    view = crop_from_args(args)
 
     def run(wd: Path) -> int:
         build = build_from_args(args, wd)
+        if view is not None:
+            bounds = build.road_map.bounds()
+            if not shapely.box(*view).intersects(shapely.box(*bounds)):
+                shown = ", ".join(f"{v:.1f}" for v in bounds)
+                raise ConfigError(f"the crop lies outside the map (its bounds are {shown})")
         with atomic_output(out) as tmp:
-            plot_road_map(build.road_map, tmp, ego_pose=pose, bev=BevRange())
+            plot_road_map(build.road_map, tmp, ego_pose=pose, bev=BevRange(), view=view)
         print(f"wrote {out}")
         return 0
 
@@ -99,6 +146,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_source_args(show)
     show.add_argument("--out", default="roads.png", help="output PNG (default %(default)s)")
     show.add_argument("--ego", help="draw the 60x30 m ego patch at X,Y,YAW")
+    show.add_argument("--center", help="plot only a square around X,Y (world metres)")
+    show.add_argument(
+        "--radius",
+        type=float,
+        help=f"half side of the --center square, metres (default {DEFAULT_CROP_RADIUS_M:g})",
+    )
+    show.add_argument("--bbox", help="plot only XMIN,YMIN,XMAX,YMAX (world metres)")
     show.set_defaults(func=_show)
     stats = rsub.add_parser("stats", help="count and total length per class")
     _add_source_args(stats)

@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+import shapely
 from matplotlib.patches import Polygon as MplPolygon
 
 from simbench.geometry import ego_to_world
@@ -48,16 +49,25 @@ def plot_road_map(
     ego_pose: np.ndarray | None = None,
     bev: BevRange | None = None,
     title: str | None = None,
+    view: tuple[float, float, float, float] | None = None,
 ) -> None:
-    """Write a PNG of `road_map`; with `ego_pose`, draw the BEV patch box around it."""
-    x0, y0, x1, y1 = road_map.bounds()
+    """Write a PNG of `road_map`; with `ego_pose`, draw the BEV patch box around it.
+
+    view: (x_min, y_min, x_max, y_max), metres, world frame: plot only this window (a crop
+        of a city-sized map), with line widths for its size; default: the whole map.
+    """
+    x0, y0, x1, y1 = road_map.bounds() if view is None else view
     span = max(x1 - x0, y1 - y0, 1.0)
     size = 10.0
     fig, ax = plt.subplots(figsize=(size, size * max((y1 - y0) / max(x1 - x0, 1.0), 0.3)))
     _draw_area(ax, road_map.drivable_area)
+    window = None if view is None else shapely.box(*view)
     for cls in MapClass:
         first = True
         for e in road_map.by_class(cls):
+            # Skip what the crop cannot show: a city has tens of thousands of elements.
+            if window is not None and not window.intersects(shapely.LineString(e.points)):
+                continue
             ax.plot(
                 e.points[:, 0],
                 e.points[:, 1],
@@ -81,6 +91,9 @@ def plot_road_map(
         world = ego_to_world(corners, np.asarray(ego_pose, float))
         ax.plot(world[:, 0], world[:, 1], "k--", lw=1.2, label="ego patch")
         ax.plot(*ego_pose[:2], "k^", ms=8)
+    if view is not None:
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
