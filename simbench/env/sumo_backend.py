@@ -2,22 +2,23 @@
 
 Episode start: SUMO loads the road build's network, gets randomTrips-style demand (Poisson
 departures of `insertion_rate` vehicles per second over the warm-up and the episode, random
-routed trips, as the `sumo` traffic backend) and an ego vehicle ``"ego"`` on random routes
-chained to `EGO_ROUTE_MARGIN` times the episode's free-flow time, departing so that SUMO has
-driven it through the history window when the warm-up ends; if SUMO is changing the ego's lane
-then (a continuous lane change, ``lane_change_duration`` > 0), the warm-up goes on until that
-lane change is over, as SUMO 1.28 segfaults when moveToXY takes over a vehicle mid-lane-change
-and has put it on the outermost lane by the manoeuvre's half-way point (`_settled`; issue 16).
-A draw whose ego finds no route or cannot enter the network is replaced by the next draw from
-the same rng, up to `MAX_DRAWS` (reset's info says ``traffic_redraws``). From then on SUMO
-never moves the ego: every step places it with ``vehicle.moveToXY(..., keepRoute=2)`` (exact
-position, mapped to the closest lane of the whole network, its route extended or replaced as
-it goes), so the other vehicles see it on their lanes, follow it, yield to it and react to its speed
-(SUMO derives the ego's speed from the distance it was moved). Where the ego's front bumper is
-beyond the edge of every lane, SUMO is given the nearest point on the nearest lane instead:
-SUMO 1.28 segfaults when a vehicle moved this way leaves the network with traffic around
-(`_on_network`). SUMO's own collision handling is off (``--collision.action none``); the env
-scores collisions itself.
+routed trips, as the `sumo` traffic backend; or `vehicles_per_lane_km`, traffic that scales
+with the network, `simbench.traffic.sumo.add_density_demand`) and an ego vehicle ``"ego"`` on
+random routes chained to `EGO_ROUTE_MARGIN` times the episode's free-flow time, departing so
+that SUMO has driven it through the history window when the warm-up ends; if SUMO is changing
+the ego's lane then (a continuous lane change, ``lane_change_duration`` > 0), the warm-up goes
+on until that lane change is over, as SUMO 1.28 segfaults when moveToXY takes over a vehicle
+mid-lane-change and has put it on the outermost lane by the manoeuvre's half-way point
+(`_settled`; issue 16). A draw whose ego finds no route or cannot enter the network is replaced
+by the next draw from the same rng, up to `MAX_DRAWS` (reset's info says ``traffic_redraws``).
+From then on SUMO never moves the ego: every step places it with ``vehicle.moveToXY(...,
+keepRoute=2)`` (exact position, mapped to the closest lane of the whole network, its route
+extended or replaced as it goes), so the other vehicles see it on their lanes, follow it, yield
+to it and react to its speed (SUMO derives the ego's speed from the distance it was moved).
+Where the ego's front bumper is beyond the edge of every lane, SUMO is given the nearest point
+on the nearest lane instead: SUMO 1.28 segfaults when a vehicle moved this way leaves the
+network with traffic around (`_on_network`). SUMO's own collision handling is off
+(``--collision.action none``); the env scores collisions itself.
 
 Interface (``traffic.interface``, `simbench.traffic.sumo_connection`): ``libsumo`` (the
 default) runs SUMO in this process, one simulation per process (a C++ singleton): a backend
@@ -47,9 +48,12 @@ from simbench.roads.source import RoadBuild
 from simbench.traffic.sumo import (
     ROUTE_TRIES,
     VEHICLE_CLASS,
+    add_density_demand,
+    add_poisson_demand,
     add_vehicle,
     passenger_edges,
     random_route,
+    resolve_demand,
     sumo_angle_to_heading,
 )
 from simbench.traffic.sumo_connection import (
@@ -99,7 +103,12 @@ def _release(conn: SumoConnection) -> None:
 class SumoEnvConfig:
     """The env's `traffic` table for the `sumo` backend.
 
-    insertion_rate: mean departures per second over the whole network.
+    insertion_rate: mean departures per second over the whole network (default 0.5 unless
+        vehicles_per_lane_km is set; 0: no traffic).
+    vehicles_per_lane_km: instead of insertion_rate, about this many vehicles per km of
+        passenger lane, from the start of the warm-up: the same density on a 10-edge and an
+        850-edge network (`simbench.traffic.sumo.add_density_demand`); 10-30 is moderate
+        urban traffic, above 50 queues.
     warmup_s: simulated before the episode starts (traffic fills the network), seconds; at
         least the history window plus one second.
     time_to_teleport: SUMO's --time-to-teleport, seconds; -1 disables teleports.
@@ -109,7 +118,8 @@ class SumoEnvConfig:
         survives SUMO crashes, several envs per process); see the module docstring.
     """
 
-    insertion_rate: float = 0.5
+    insertion_rate: float | None = None
+    vehicles_per_lane_km: float | None = None
     warmup_s: float = 10.0
     time_to_teleport: float = -1.0
     lane_change_duration: float = 3.0
@@ -117,7 +127,7 @@ class SumoEnvConfig:
 
     def __post_init__(self) -> None:
         p = "traffic.sumo"
-        check_range(f"{p}.insertion_rate", self.insertion_rate, 0.0, 100.0)
+        resolve_demand(self, p, positive_rate=False)
         check_range(f"{p}.warmup_s", self.warmup_s, 0.0, 3600.0)
         if self.time_to_teleport != -1.0:
             check_range(f"{p}.time_to_teleport", self.time_to_teleport, 0.0, 3600.0, lo_open=True)
@@ -237,15 +247,10 @@ class SumoBackend(SimBackend):
         if len(edges) < 2:
             raise InputFileError("the SUMO network needs at least two edges open to passenger cars")
         horizon = cfg.warmup_s + episode_s
-        if cfg.insertion_rate > 0:
-            rate = cfg.insertion_rate
-            # Expected count plus a 6-sigma margin of exponential gaps, cut at the horizon.
-            n_max = int(rate * horizon + 6 * np.sqrt(rate * horizon) + 10)
-            departs = np.cumsum(rng.exponential(1.0 / rate, n_max))
-            for i, depart in enumerate(departs[departs < horizon]):
-                leg = random_route(ls, rng, edges)
-                if leg is not None:
-                    add_vehicle(ls, f"v{i}", leg[0], float(depart))
+        if cfg.vehicles_per_lane_km is not None:
+            add_density_demand(ls, rng, edges, cfg.vehicles_per_lane_km, horizon)
+        elif cfg.insertion_rate:
+            add_poisson_demand(ls, rng, edges, cfg.insertion_rate, horizon)
         route: list[str] = []
         travel = 0.0
         for _ in range(EGO_ROUTE_MAX_LEGS):

@@ -28,6 +28,10 @@ Metrics (per episode):
   [−4.05, 2.40] m/s², |lateral acceleration| ≤ 4.89 m/s², |longitudinal jerk| ≤ 4.13 m/s³,
   |yaw rate| ≤ 0.95 rad/s, |yaw acceleration| ≤ 1.93 rad/s²; ``comfort_ratio`` is the
   fraction of steps within all bounds.
+- ``traffic``: other vehicles whose centre is in the ego's patch (the default BEV, 60 m x 30 m
+  around the ego, ego frame): ``agents_in_patch_mean`` per step and ``alone_max_s``, the
+  longest time with none. When that reaches `ALONE_WARN_S`, a `RuntimeWarning` (once per
+  process) says the traffic is too sparse for the network.
 - ``forecast``: minADE_K / minFDE_K / MR (`simbench.metrics.forecast`) of the forecasts issued
   at each step, scored F steps later against the positions the agents really reached; agents
   that left the simulation before then are not scored.
@@ -44,6 +48,7 @@ comfort_ratio, lane = lane_keeping.
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Iterable
@@ -74,6 +79,10 @@ COMFORT_BOUNDS = {
     "yaw_rate": (-0.95, 0.95),
     "yaw_accel": (-1.93, 1.93),
 }
+# The ego's patch for the traffic metric: the default BEV around the ego, ego frame.
+PATCH_HALF_LENGTH_M = 30.0
+PATCH_HALF_WIDTH_M = 15.0
+ALONE_WARN_S = 10.0
 _PIECE_M = 5.0  # centerlines are cut into pieces at most this long for the nearest-lane index
 
 
@@ -441,6 +450,46 @@ class Comfort(SafetyMetric):
         return {"comfort_ratio": ratio, "comfortable": float(self._ok == self._steps)}
 
 
+def in_patch(ego_box: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Whether points `xy` (A, 2) lie in the patch around `ego_box` (5,): (A,) bool."""
+    rel = np.asarray(xy, np.float64).reshape(-1, 2) - ego_box[:2]
+    c, s = np.cos(ego_box[2]), np.sin(ego_box[2])
+    x = rel[:, 0] * c + rel[:, 1] * s
+    y = -rel[:, 0] * s + rel[:, 1] * c
+    return (np.abs(x) <= PATCH_HALF_LENGTH_M) & (np.abs(y) <= PATCH_HALF_WIDTH_M)
+
+
+@SAFETY_METRICS.register("traffic")
+class TrafficNearby(SafetyMetric):
+    name = "traffic"
+    MESSAGE = (
+        "the ego's 60 m x 30 m patch held no other vehicle for {:g} s: the traffic is too "
+        "sparse for this network (a rate per network thins out on a large one); set the "
+        "env's traffic.vehicles_per_lane_km (sumo backend) for traffic that scales with it"
+    )
+
+    def reset(self, road: RoadContext, dt: float) -> None:
+        super().reset(road, dt)
+        self._steps = 0
+        self._count = 0
+        self._run = 0
+        self._longest = 0
+
+    def update(self, frame: SafetyFrame) -> dict[str, float]:
+        n = int(in_patch(frame.ego_box, frame.agent_boxes[:, :2]).sum())
+        self._steps += 1
+        self._count += n
+        self._run = 0 if n else self._run + 1
+        self._longest = max(self._longest, self._run)
+        if self._run == round(ALONE_WARN_S / self.dt):
+            warnings.warn(self.MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
+        return {"agents_in_patch": float(n)}
+
+    def summary(self) -> dict[str, float]:
+        mean = self._count / self._steps if self._steps else 0.0
+        return {"agents_in_patch_mean": mean, "alone_max_s": self._longest * self.dt}
+
+
 @SAFETY_METRICS.register("forecast")
 class ForecastAccuracy(SafetyMetric):
     """Buffers each step's forecasts and the agents' positions; scores a forecast once its F
@@ -558,7 +607,10 @@ class EpisodeScorer:
 
 
 __all__ = [
+    "ALONE_WARN_S",
     "COMFORT_BOUNDS",
+    "PATCH_HALF_LENGTH_M",
+    "PATCH_HALF_WIDTH_M",
     "SAFETY_METRICS",
     "EpisodeScorer",
     "ForecastRecord",
@@ -569,5 +621,6 @@ __all__ = [
     "box_corners",
     "boxes_overlap",
     "composite_score",
+    "in_patch",
     "time_to_collision",
 ]

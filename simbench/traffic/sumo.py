@@ -3,7 +3,11 @@
 Demand is randomTrips-style and comes only from the rng: departures form a Poisson process of
 `insertion_rate` vehicles per second over the warm-up and the recorded window; each vehicle
 gets a random origin and destination edge (both open to passenger cars) joined by SUMO's
-fastest route (`libsumo.simulation.findRoute`). One more vehicle drives chained random routes
+fastest route (`libsumo.simulation.findRoute`). A rate per network gives a small network
+dense traffic and a city almost none, so `vehicles_per_lane_km` may replace it: that many
+vehicles per km of passenger lane start at random free places of their first edges at time 0,
+and Poisson departures at the rate that keeps the count (count / mean free-flow trip time
+of the drawn trips) follow (`add_density_demand`). One more vehicle drives chained random routes
 through the whole window, so that a full-length ego exists even when trips are short. SUMO
 itself is seeded from the rng too, so a seed fixes the scene bit for bit.
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import math
 import threading
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +36,7 @@ import numpy as np
 from simbench.config import check_range
 from simbench.errors import ConfigError, InputFileError, MissingDependencyError, SimbenchError
 from simbench.geometry import wrap_angle
+from simbench.metrics.safety import ALONE_WARN_S, in_patch
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
 from simbench.traffic.scene import AgentType, Scene, Tracks
@@ -59,7 +65,11 @@ class SumoTrafficConfig:
     duration_s: recorded window, seconds (10 Hz steps); its first step is SUMO time
         warmup_s + 0.1 (scene metadata "start_time_s").
     warmup_s: simulated before recording starts, so the network fills with traffic, seconds.
-    insertion_rate: mean vehicle departures per second over the whole network.
+    insertion_rate: mean vehicle departures per second over the whole network (default 0.5
+        unless vehicles_per_lane_km is set).
+    vehicles_per_lane_km: instead of insertion_rate, traffic that scales with the network:
+        about this many vehicles per km of passenger lane (module docstring); 10-30 is
+        moderate urban traffic, above 50 queues.
     time_to_teleport: SUMO's --time-to-teleport, seconds; -1 disables teleports (jammed
         vehicles wait). Teleports and collisions are counted in the scene metadata.
     lane_change_duration: seconds a lane change takes (SUMO's --lanechange.duration); 0 makes
@@ -68,7 +78,8 @@ class SumoTrafficConfig:
 
     duration_s: float = 60.0
     warmup_s: float = 20.0
-    insertion_rate: float = 0.5
+    insertion_rate: float | None = None
+    vehicles_per_lane_km: float | None = None
     time_to_teleport: float = -1.0
     lane_change_duration: float = 3.0
 
@@ -76,10 +87,34 @@ class SumoTrafficConfig:
         p = "traffic.sumo"
         check_range(f"{p}.duration_s", self.duration_s, 0.0, 3600.0, lo_open=True)
         check_range(f"{p}.warmup_s", self.warmup_s, 0.0, 3600.0)
-        check_range(f"{p}.insertion_rate", self.insertion_rate, 0.0, 100.0, lo_open=True)
+        resolve_demand(self, p, positive_rate=True)
         if self.time_to_teleport != -1.0:
             check_range(f"{p}.time_to_teleport", self.time_to_teleport, 0.0, 3600.0, lo_open=True)
         check_range(f"{p}.lane_change_duration", self.lane_change_duration, 0.0, 10.0)
+
+
+DEFAULT_INSERTION_RATE = 0.5
+MAX_VEHICLES_PER_LANE_KM = 150.0  # about jam density: a car every 6.7 m
+
+
+def resolve_demand(config: Any, prefix: str, positive_rate: bool) -> None:
+    """Validate `config`'s insertion_rate / vehicles_per_lane_km (one of them, not both) and
+    fill in the default rate when neither is set (a frozen dataclass, in __post_init__)."""
+    rate, density = config.insertion_rate, config.vehicles_per_lane_km
+    if rate is not None and density is not None:
+        raise ConfigError(
+            f"set {prefix}.insertion_rate (per network) or {prefix}.vehicles_per_lane_km "
+            "(per km of lane), not both"
+        )
+    if density is not None:
+        check_range(
+            f"{prefix}.vehicles_per_lane_km", density, 0.0, MAX_VEHICLES_PER_LANE_KM, lo_open=True
+        )
+        return
+    if rate is None:
+        object.__setattr__(config, "insertion_rate", DEFAULT_INSERTION_RATE)
+    else:
+        check_range(f"{prefix}.insertion_rate", rate, 0.0, 100.0, lo_open=positive_rate)
 
 
 def _libsumo() -> Any:
@@ -158,7 +193,7 @@ class SumoTrafficBackend(TrafficBackend):
         except ls.TraCIException as exc:
             raise InputFileError(f"SUMO cannot load network {net}: {exc}") from None
         try:
-            counts = _add_demand(ls, rng, c.insertion_rate, warmup * STEP_LENGTH, c.duration_s)
+            counts = _add_demand(ls, rng, c, warmup * STEP_LENGTH)
             recorder = _Recorder(steps)
             teleports = collisions = 0
             subscribed = [ls.VAR_POSITION, ls.VAR_ANGLE, ls.VAR_SPEED, ls.VAR_LENGTH, ls.VAR_WIDTH]
@@ -190,13 +225,17 @@ class SumoTrafficBackend(TrafficBackend):
             "duration_s": c.duration_s,
             "insertion_rate": c.insertion_rate,
         }
-        return Scene(build.road_map, tracks, choose_ego(tracks), metadata)
+        if c.vehicles_per_lane_km is not None:  # only then: scenes of rate demand keep their bytes
+            metadata["vehicles_per_lane_km"] = c.vehicles_per_lane_km
+        scene = Scene(build.road_map, tracks, choose_ego(tracks), metadata)
+        warn_if_alone(alone_s(tracks, scene.ego_index))
+        return scene
 
 
 def _add_demand(
-    ls: Any, rng: np.random.Generator, rate: float, warmup_s: float, duration_s: float
+    ls: Any, rng: np.random.Generator, c: SumoTrafficConfig, warmup_s: float
 ) -> dict[str, int]:
-    """Add the long-running trip and the Poisson departures over the whole simulated time.
+    """Add the long-running trip and the demand of `c` over the whole simulated time.
 
     Returns counts for the scene metadata."""
     edges = passenger_edges(ls)
@@ -204,24 +243,105 @@ def _add_demand(
         raise InputFileError("the SUMO network needs at least two edges open to passenger cars")
     lead = min(warmup_s, LONG_TRIP_LEAD_S)
     long_trip = _add_long_trip(
-        ls, rng, edges, warmup_s - lead, LONG_TRIP_MARGIN * (lead + duration_s)
+        ls, rng, edges, warmup_s - lead, LONG_TRIP_MARGIN * (lead + c.duration_s)
     )
-    horizon = warmup_s + duration_s
+    horizon = warmup_s + c.duration_s
+    if c.vehicles_per_lane_km is not None:
+        requested, added = add_density_demand(ls, rng, edges, c.vehicles_per_lane_km, horizon)
+    else:
+        assert c.insertion_rate is not None
+        requested, added = add_poisson_demand(ls, rng, edges, c.insertion_rate, horizon)
+    return {
+        "vehicles_requested": requested + 1,
+        "vehicles_routed": added + int(long_trip),
+        "long_trip": int(long_trip),
+    }
+
+
+def add_poisson_demand(
+    ls: Any,
+    rng: np.random.Generator,
+    edges: list[str],
+    rate: float,
+    horizon: float,
+    start: float = 0.0,
+    prefix: str = "v",
+) -> tuple[int, int]:
+    """Poisson departures of `rate` vehicles/s from `start` to `horizon` (s) on random routes,
+    named prefix + index; returns (requested, routed)."""
+    span = horizon - start
     # Expected count plus a 6-sigma margin of exponential gaps, cut at the horizon.
-    n_max = int(rate * horizon + 6 * math.sqrt(rate * horizon) + 10)
-    departs = np.cumsum(rng.exponential(1.0 / rate, n_max))
+    n_max = int(rate * span + 6 * math.sqrt(rate * span) + 10)
+    departs = start + np.cumsum(rng.exponential(1.0 / rate, n_max))
     departs = departs[departs < horizon]
     added = 0
     for i, depart in enumerate(departs):
         route = random_route(ls, rng, edges)
         if route is not None:
-            add_vehicle(ls, f"v{i}", route[0], depart)
+            add_vehicle(ls, f"{prefix}{i}", route[0], depart)
             added += 1
-    return {
-        "vehicles_requested": len(departs) + 1,
-        "vehicles_routed": added + int(long_trip),
-        "long_trip": int(long_trip),
-    }
+    return len(departs), added
+
+
+def add_density_demand(
+    ls: Any, rng: np.random.Generator, edges: list[str], density: float, horizon: float
+) -> tuple[int, int]:
+    """About `density` vehicles per km of passenger lane from time 0 to `horizon` (s): that
+    many start at random free places on random routes at time 0 (named ``d<i>``), and Poisson
+    departures (``v<i>``) replace those that arrive, at count / mean free-flow trip time.
+    Returns (requested, routed)."""
+    target = round(density * passenger_lane_km(ls, edges))
+    times = []
+    for i in range(target):
+        route = random_route(ls, rng, edges)
+        if route is not None:
+            add_vehicle(ls, f"d{i}", route[0], 0.0, depart_pos="random_free")
+            times.append(route[1])
+    if not times:
+        return target, 0
+    rate = len(times) / max(float(np.mean(times)), 1.0)
+    requested, added = add_poisson_demand(ls, rng, edges, rate, horizon)
+    return target + requested, len(times) + added
+
+
+def passenger_lane_km(ls: Any, edges: list[str]) -> float:
+    """Total length (km) of the lanes open to passenger cars on `edges`."""
+    wanted = set(edges)
+    total = 0.0
+    for lane in ls.lane.getIDList():
+        if ls.lane.getEdgeID(lane) in wanted and _passenger_lane(ls, lane):
+            total += ls.lane.getLength(lane)
+    return total / 1000.0
+
+
+_ALONE_MESSAGE = (
+    "the ego's 60 m x 30 m patch held no other vehicle for {:g} s or more: the traffic is "
+    "too sparse for this network (a rate per network thins out on a large one); set "
+    "traffic.sumo.vehicles_per_lane_km for traffic that scales with the network"
+)
+
+
+def alone_s(tracks: Tracks, ego: int) -> float:
+    """The longest time (s) in which no other agent's centre was in the ego's patch
+    (`simbench.metrics.safety.in_patch`) while the ego was recorded."""
+    alone = tracks.valid[ego].copy()
+    for t in np.flatnonzero(alone):
+        box = np.array([*tracks.position[ego, t], tracks.heading[ego, t], 0.0, 0.0])
+        others = tracks.valid[:, t].copy()
+        others[ego] = False
+        alone[t] = not in_patch(box, tracks.position[others, t]).any()
+    longest = run = 0
+    for a in alone:
+        run = run + 1 if a else 0
+        longest = max(longest, run)
+    return longest * tracks.dt
+
+
+def warn_if_alone(seconds: float) -> None:
+    """Warn (once per process: the message is constant) when the ego was alone for at least
+    `ALONE_WARN_S`."""
+    if seconds >= ALONE_WARN_S:
+        warnings.warn(_ALONE_MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
 
 
 def random_route(
@@ -260,10 +380,24 @@ def _add_long_trip(
     return bool(route)
 
 
-def add_vehicle(ls: Any, vid: str, route: list[str], depart: float) -> None:
+def add_vehicle(
+    ls: Any, vid: str, route: list[str], depart: float, depart_pos: str = "base"
+) -> None:
     ls.route.add(f"r_{vid}", route)
     ls.vehicle.add(
-        vid, f"r_{vid}", depart=f"{round(depart, 1):.1f}", departLane="best", departSpeed="max"
+        vid,
+        f"r_{vid}",
+        depart=f"{round(depart, 1):.1f}",
+        departLane="best",
+        departPos=depart_pos,
+        departSpeed="max",
+    )
+
+
+def _passenger_lane(ls: Any, lane: str) -> bool:
+    allowed = ls.lane.getAllowed(lane)
+    return VEHICLE_CLASS in allowed or (
+        not allowed and VEHICLE_CLASS not in ls.lane.getDisallowed(lane)
     )
 
 
@@ -271,12 +405,7 @@ def passenger_edges(ls: Any) -> list[str]:
     """Sorted ids of the normal edges with at least one lane open to passenger cars."""
     edges = set()
     for lane in ls.lane.getIDList():
-        if lane.startswith(":"):
-            continue
-        allowed = ls.lane.getAllowed(lane)
-        if VEHICLE_CLASS in allowed or (
-            not allowed and VEHICLE_CLASS not in ls.lane.getDisallowed(lane)
-        ):
+        if not lane.startswith(":") and _passenger_lane(ls, lane):
             edges.add(ls.lane.getEdgeID(lane))
     return sorted(edges)
 
@@ -396,8 +525,14 @@ __all__ = [
     "VEHICLE_CLASS",
     "SumoTrafficBackend",
     "SumoTrafficConfig",
+    "add_density_demand",
+    "add_poisson_demand",
     "add_vehicle",
+    "alone_s",
     "choose_ego",
     "passenger_edges",
+    "passenger_lane_km",
     "random_route",
+    "resolve_demand",
+    "warn_if_alone",
 ]
