@@ -190,6 +190,20 @@ def _report() -> dict:
         },
         "closed_loop": {v: dict(loop) for v in ("gt", "det", "iid-laplace", "lrpd")},
         "sweep": [{"length_scale": 0.0}],
+        "structure": {
+            "cells": [
+                {
+                    "scenario": "correlated",
+                    "length_scale": 10.0,
+                    "amplitude": 1.0,
+                    "episodes": 2,
+                    "rates": {v: {} for v in ("lrpd", "iid", "none")},
+                    "paired": {},
+                }
+            ],
+            "half_width": 0.03,
+            "episode_s": 1.5,
+        },
         "preset": "test",
         "seed": 0,
     }
@@ -221,6 +235,9 @@ def test_validate_report_accepts_the_schema_and_rejects_deviations() -> None:
     bad.append(r)
     r = _report()
     del r["map_matters"]["rows"]["none"]  # Table II(a)'s no-map row too
+    bad.append(r)
+    r = _report()
+    del r["structure"]["cells"][0]["rates"]["none"]  # Table IV's uncertainty-blind control
     bad.append(r)
     r = _report()
     r["map_matters"]["rows"]["gt"]["minADE6"]["turning"] = float("nan")

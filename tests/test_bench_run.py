@@ -76,10 +76,21 @@ def test_report_schema_and_content(first_run) -> None:
         "constant_velocity",
     }
     assert block["count"]["all"] > 0 and block["rows"]["gt"]["minADE6"]["all"] > 0.0
+    grid = report["structure"]
+    cells = preset.structure.cells
+    assert [(c["scenario"], c["length_scale"], c["amplitude"]) for c in grid["cells"]] == cells
+    for c in grid["cells"]:
+        assert c["episodes"] == preset.structure.episodes
+        for v in ("lrpd", "iid", "none"):
+            assert 0.0 <= c["rates"][v]["score"]["mean"] <= 1.0
+        d = c["paired"]["lrpd-iid"]["score"]
+        assert d["n"] == preset.structure.episodes and d["ci95"][0] <= d["mean"] <= d["ci95"][1]
     md = (report_dir / "report.md").read_text()
-    for title in ("Table I", "Table II", "Table II(a)", "Table III", "Sweep", "observation-lrpd"):
+    titles = ("Table I", "Table II", "Table II(a)", "Table III", "Table IV", "Sweep")
+    for title in (*titles, "observation-lrpd"):
         assert title in md
-    for png in ("samples.png", "sweep_nll.png", "sweep_forecast.png", "sweep_safety.png"):
+    pngs = ("samples.png", "sweep_nll.png", "sweep_forecast.png", "sweep_safety.png")
+    for png in (*pngs, "structure_grid.png"):
         data = (report_dir / png).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000, png
         assert f"]({png})" in md

@@ -144,6 +144,7 @@ def write_plots(
     seed: int,
 ) -> dict[str, str]:
     """Write every figure into `work`; returns {title: file name} in report order."""
+    from simbench.bench.structure import heatmap
     from simbench.models.mapper.plot import plot_predictions
     from simbench.train.mapper import load_mapper_run
 
@@ -153,12 +154,17 @@ def write_plots(
     plot_sweep_nll(report, work / "sweep_nll.png")
     plot_sweep_forecast(report, work / "sweep_forecast.png")
     plot_sweep_safety(evals["closed_loop"], work / "sweep_safety.png")
-    return {
+    files = {
         f"Samples, iid-Laplace vs LRPD (validation frame {val[frame].frame_id})": "samples.png",
         "NLL and KL to the truth against ℓ": "sweep_nll.png",
         "Forecast error against ℓ": "sweep_forecast.png",
         "Closed-loop safety against ℓ": "sweep_safety.png",
     }
+    if heatmap(evals["structure"]["cells"], work / "structure_grid.png"):
+        files["Where structure matters: Δscore LRPD − iid per cell (Table IV)"] = (
+            "structure_grid.png"
+        )
+    return files
 
 
 __all__ = [

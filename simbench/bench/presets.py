@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from simbench.bench.structure import GridSpec
 from simbench.config import check_choice, check_range
 from simbench.errors import ConfigError
 
@@ -90,6 +91,8 @@ class Preset:
     map_train_scenes / map_val_scenes: scenes of the map-matters datasets (patch `map_patch`,
         see `MAP_MATTERS_VARIANTS`); map_predictor_train: [train] overrides of those
         predictors (on top of predictor_train); map_predictor_model: their [model] overrides.
+    structure: the closed-loop grid of Table IV (`simbench.bench.structure`), sized to the
+        preset's budget; its rollout seed is derived from the bench seed.
     budget: the wall-time target, for the report; note: a caveat the report prints.
     """
 
@@ -122,6 +125,9 @@ class Preset:
     map_predictor_model: dict[str, Any] = field(default_factory=lambda: {"max_agents": 32})
     map_predictor_train: dict[str, Any] = field(
         default_factory=lambda: {"epochs": 6, "warmup_steps": 50}
+    )
+    structure: GridSpec = field(
+        default_factory=lambda: GridSpec(("correlated",), (0.0, 10.0), (1.0, 4.0), 8, 10.0)
     )
     note: str = ""
     hidden: bool = False
@@ -193,6 +199,7 @@ PRESETS: dict[str, Preset] = {
         mapper_train={"epochs": 3, "warmup_steps": 30},
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 12, "warmup_steps": 30},
+        structure=GridSpec(("correlated",), (0.0, 10.0), (1.0, 4.0), 8, 10.0),
         model_seed=0,
         note=_SMALL_NOTE,
         threads=1,
@@ -213,6 +220,9 @@ PRESETS: dict[str, Preset] = {
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 10, "warmup_steps": 30},
         map_train_scenes=24,
+        structure=GridSpec(
+            ("correlated", "harsh"), (0.0, 2.0, 5.0, 10.0, 30.0), (1.0, 2.0, 4.0), 10, 10.0
+        ),
         note=_SMALL_NOTE,
         threads=1,
     ),
@@ -242,6 +252,9 @@ PRESETS: dict[str, Preset] = {
         map_train_scenes=200,
         map_val_scenes=20,
         map_predictor_train={"epochs": 30},
+        structure=GridSpec(
+            ("correlated", "harsh"), (0.0, 2.0, 5.0, 10.0, 30.0), (1.0, 2.0, 4.0), 200, 20.0
+        ),
         threads=8,
         workers=8,
         eval_samples=32,
@@ -293,6 +306,7 @@ PRESETS: dict[str, Preset] = {
         map_val_scenes=1,
         map_predictor_model={"max_agents": 4},
         map_predictor_train={"epochs": 1},
+        structure=GridSpec(("correlated",), (10.0,), (1.0,), 2, 1.5),
         hidden=True,
     ),
 }

@@ -14,6 +14,11 @@
      "closed_loop": {variant: {"collision_rate", "offroad_rate", "score", "episodes"}},
      "sweep":       [{"length_scale", "observation_nll", "mapping", "prediction",
                       "closed_loop"}],
+     "structure":   {"cells": [{"scenario", "length_scale", "amplitude", "episodes",
+                                "rates": {variant: {metric: {"mean", "ci95", "n"}}},
+                                "paired": {"lrpd-iid" | "iid-none" | "lrpd-none":
+                                           {metric: {"mean", "ci95", "n", "n_for_half_width"}}}}],
+                     "half_width", "episode_s"}   (Table IV, `simbench.bench.structure`)
      "preset": str, "seed": int}
 
 heads det, iid-laplace, lrpd; prediction variants none (no map), gt, det, iid-laplace, lrpd,
@@ -35,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from simbench.bench import map_matters as mm
+from simbench.bench import structure
 from simbench.bench.closed_loop import BASELINE, SWEEP_VARIANTS
 from simbench.bench.presets import (
     HEADS,
@@ -48,7 +54,7 @@ from simbench.io import atomic_write_bytes, atomic_write_json
 
 # 2: Table II has the no-map row; 3: proper scores and the observation rows; 4: Table II(a)
 REPORT_VERSION = 4
-EVALS = ("mapping", "prediction", "map_matters", "closed_loop", "sweep")
+EVALS = ("mapping", "prediction", "map_matters", "closed_loop", "sweep", "structure")
 MAPPING_KEYS = (
     "mAP",
     "nll",
@@ -78,6 +84,7 @@ REPORT_KEYS = (
     "map_matters",
     "closed_loop",
     "sweep",
+    "structure",
     "preset",
     "seed",
 )
@@ -185,6 +192,7 @@ def build_report(evals: dict[str, Any], preset: str, seed: int) -> dict[str, Any
         "map_matters": mm.report_block(evals["map_matters"], number),
         "closed_loop": {v: _closed_loop_row(loop["variants"][v]) for v in PREDICTION_VARIANTS},
         "sweep": sweep,
+        "structure": structure.report_block(evals["structure"], number),
         "preset": preset,
         "seed": int(seed),
     }
@@ -239,6 +247,12 @@ def validate_report(report: dict[str, Any]) -> None:
         need(all(is_num(x) for x in row.values()), f"closed_loop.{v} values")
         need(isinstance(row["episodes"], int) and row["episodes"] > 0, f"closed_loop.{v}.episodes")
     need(isinstance(report["sweep"], list) and report["sweep"], "sweep must be a non-empty list")
+    grid = report["structure"]
+    need(sorted(grid) == ["cells", "episode_s", "half_width"], "structure keys")
+    need(isinstance(grid["cells"], list) and grid["cells"], "structure.cells must be non-empty")
+    for c in grid["cells"]:
+        need(sorted(c["rates"]) == sorted(structure.VARIANTS), "structure cell variants")
+        need(isinstance(c["episodes"], int) and c["episodes"] > 0, "structure cell episodes")
     for row in report["sweep"]:
         need(is_num(row["length_scale"]), "sweep length_scale")
 
@@ -445,6 +459,7 @@ def markdown(
             str(cl[SWEEP_VARIANTS[0]]["episodes"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += structure.markdown(report["structure"], _f, _ci)
     lines += ["", "## Figures", ""]
     for title, file in plots.items():
         lines += [f"**{title}**", "", f"![{title}]({file})", ""]

@@ -379,6 +379,7 @@ class BenchPlan:
             )
         )
         self._plan_closed_loop(common)
+        self._plan_structure()
         self._plan_report()
 
     def _plan_closed_loop(self, common: dict[str, Any]) -> None:
@@ -413,6 +414,35 @@ class BenchPlan:
             return {v: r["score"] for v, r in result["variants"].items()}
 
         self._add(Stage("eval/closed_loop", "eval/closed_loop.json", spec, tuple(deps), run))
+
+    def _plan_structure(self) -> None:
+        from dataclasses import replace
+
+        from simbench.bench import structure
+        from simbench.scenario import load_scenario
+
+        p = self.preset
+        grid = replace(p.structure, seed=st.derive_seed(self.seed, "structure"))
+
+        def env(scenario: str) -> dict[str, Any] | None:
+            if p.num_blocks is None:
+                return None
+            road = load_scenario(scenario).road
+            params = {**road.params, "num_blocks": p.num_blocks}
+            return {"road_source": road.source, "road_params": params}
+
+        def run(work: Path) -> dict[str, Any]:
+            log = (lambda msg: print(msg, file=sys.stderr)) if self.progress else None
+            result = structure.run_grid(grid, p.workers, self.executor, env, log)
+            st.write_json(work, result)
+            return {"cells": len(result["cells"])}
+
+        spec = {
+            "kind": "eval-structure",
+            "grid": to_dict(grid),
+            "env": {sc: env(sc) for sc in grid.scenarios},
+        }
+        self._add(Stage("eval/structure", "eval/structure.json", spec, (), run))
 
     def _plan_report(self) -> None:
         from simbench.bench import report as rp
