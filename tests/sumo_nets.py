@@ -155,6 +155,14 @@ def build_sidewalks_no_walkingareas(workdir: Path) -> Path:
     return _convert(workdir, "sidewalks_only", inputs, options)
 
 
+def build_sidewalks_walkingareas(workdir: Path) -> Path:
+    """`build_sidewalks_no_walkingareas` with walking areas (--walkingareas): the pavement at
+    the junctions is marked, the reference for where the kerb runs."""
+    inputs = _cross_inputs(workdir, "sidewalks_wa", lanes=1)
+    options = (*NO_TURNAROUNDS, "--sidewalks.guess", "true", "--walkingareas", "true")
+    return _convert(workdir, "sidewalks_wa", inputs, options)
+
+
 def build_no_internal(workdir: Path) -> Path:
     """The base junction without junction-internal lanes (--no-internal-links)."""
     inputs = _cross_inputs(workdir, "nointernal")
@@ -170,6 +178,7 @@ BUILDERS: dict[str, Callable[[Path], Path]] = {
     "gzip": build_gzip,
     "sidewalks_crossings": build_sidewalks_crossings,
     "sidewalks_no_walkingareas": build_sidewalks_no_walkingareas,
+    "sidewalks_walkingareas": build_sidewalks_walkingareas,
     "no_internal": build_no_internal,
 }
 

@@ -73,6 +73,25 @@ def test_a_median_wider_than_the_tolerance_stays_outlined(tmp_path):
     assert read_net(plain).drivable_area.contains(shapely.Point(-40.0, 0.0))
 
 
+def test_junctions_without_walking_areas_end_at_the_kerb(tmp_path_factory):
+    # SUMO's junction shapes span the sidewalks; with walking areas the reader cuts them off,
+    # without them it keeps the part the lanes through the junction drive on.
+    bare = read_net(cached_net("sidewalks_no_walkingareas", tmp_path_factory))
+    marked = read_net(cached_net("sidewalks_walkingareas", tmp_path_factory))
+    assert _counts(bare) == _counts(marked)
+    assert bare.drivable_area.symmetric_difference(marked.drivable_area).area < 2.0
+    lanes = shapely.union_all(
+        [shapely.LineString(ln.centerline).buffer(ln.width / 2) for ln in bare.lane_graph.lanes]
+    )
+    (ring,) = bare.by_class(MapClass.BOUNDARY)
+    assert shapely.distance(shapely.points(ring.points), lanes).max() < 0.2
+    # The junction's centre and every junction lane are still drivable.
+    assert bare.drivable_area.contains(shapely.Point(0.0, 0.0))
+    area = bare.drivable_area.buffer(0.01)
+    for ln in bare.lane_graph.lanes:
+        assert area.contains(shapely.LineString(ln.centerline)), ln.id
+
+
 # --- file networks in scenarios: relative paths, the network's sha256 in the fingerprint --
 
 

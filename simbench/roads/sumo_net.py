@@ -11,7 +11,9 @@ Extraction rules (world frame, metres; SUMO lane shapes are lane centrelines):
 - ped_crossing: each pedestrian crossing lane buffered by half its width, closed.
 
 The drivable area is the union of the vehicle-lane polygons (centreline buffered by half the
-lane width, flat caps) and the junction shapes less their walking areas. Gaps of up to
+lane width, flat caps) and the junction shapes less their walking areas (at a junction with
+sidewalks but no walking areas, the part of its shape that the lanes through it cover,
+since the shape spans the pavement too). Gaps of up to
 0.3 m between neighbouring lanes of one carriageway (old-format nets space 3.2 m lanes
 3.3 m apart) are closed, and thin holes are dropped: no boundary inside a carriageway.
 """
@@ -42,6 +44,9 @@ _SLIVER = 0.5
 # Opposite directions whose left borders are farther apart than this have a median between
 # them: the boundary outlines it, so no divider is drawn (metres, mean distance).
 _OPPOSITE_TOL = 0.3
+# Closing radius (metres) that joins the lanes crossing a junction without walking areas
+# into its drivable part; smaller than the radius of a kerb at a corner.
+_KERB_CLOSING = 1.5
 # Neighbouring lanes farther apart than this have a gap that _gap_fills closes (metres);
 # closer ones only miss each other by the 0.01 m rounding of SUMO's coordinates.
 _MIN_GAP = 0.03
@@ -250,16 +255,57 @@ def _drivable_area(net: Any, vehicle_lanes: list[Any]) -> BaseGeometry:
         poly = _polygon(node.getShape())
         if poly is None:
             continue
-        if walk is not None:
+        if walk is not None and poly.intersects(walk):
             # Walking-area outlines only roughly follow the junction's: an opening removes the
             # thin slivers of pavement their difference leaves behind.
             poly = poly.difference(walk).buffer(-_SLIVER, join_style="mitre")
             poly = poly.buffer(_SLIVER, join_style="mitre")
+        elif _has_pavement(node):
+            poly = _kerbed_junction(node, poly, by_id)
         parts.append(poly)
     # Morphological closing with mitre joins: seals the gaps, keeps convex corners in place.
     area = shapely.union_all(parts).buffer(_SEAL, join_style="mitre")
     area = area.buffer(-_SEAL, join_style="mitre")
     return _clean(area)
+
+
+def _has_pavement(node: Any) -> bool:
+    """Whether an edge at `node` has lanes cars may not use (sidewalks, bike lanes): the
+    junction's shape then covers their pavement too."""
+    edges = [*node.getIncoming(), *node.getOutgoing()]
+    return any(
+        not ln.allows(VEHICLE_CLASS) for e in edges if e.getFunction() == "" for ln in e.getLanes()
+    )
+
+
+def _kerbed_junction(
+    node: Any, poly: BaseGeometry, lanes_by_id: dict[str, tuple[BaseGeometry, Any]]
+) -> BaseGeometry:
+    """The part of the junction shape `poly` that cars drive on, where no walking area marks
+    the pavement: SUMO's junction shape spans the sidewalks too, 1-3 m past the kerb.
+
+    The vehicle lanes through the junction (its internal lanes) and the ends of the lanes at
+    it are closed with radius _KERB_CLOSING, which fills the gaps between crossing lanes but
+    not the pavement corners (the kerb follows the right-turn lanes, whose radius is larger),
+    then cut to the junction shape with holes filled. A junction without internal vehicle
+    lanes keeps its shape.
+    lanes_by_id: lane id -> (lane polygon, sumolib lane), for the vehicle lanes.
+    """
+    through = [lanes_by_id[i][0] for i in node.getInternal() if i in lanes_by_id]
+    if not through:
+        return poly
+    ends = [
+        lanes_by_id[ln.getID()][0]
+        for e in (*node.getIncoming(), *node.getOutgoing())
+        for ln in e.getLanes()
+        if ln.getID() in lanes_by_id
+    ]
+    lanes = shapely.union_all([*through, *ends])
+    closed = lanes.buffer(_KERB_CLOSING).buffer(-_KERB_CLOSING)
+    closed = shapely.union_all(
+        [Polygon(p.exterior) for p in shapely.get_parts(closed) if isinstance(p, Polygon)]
+    )
+    return shapely.intersection(closed, poly)
 
 
 def _gap_fills(net: Any, lanes_by_id: dict[str, tuple[BaseGeometry, Any]]) -> list[BaseGeometry]:
