@@ -78,6 +78,12 @@ class ClosedLoopConfig:
         its exact covariance) or "mapper" (a trained mapper, `mapper_run`).
     map_uncertainty: what reaches the observation of the estimate's uncertainty: "full"
         (low-rank + diagonal), "diag" (the diagonal only) or "none" (means only).
+    map_update_s: perception and map estimation run every map_update_s seconds (a whole
+        number of 0.1 s steps; 0.1 = every step); in between, the last estimate is carried
+        into the current ego frame by the ego's own motion (exact odometry), as an onboard
+        stack propagates its map between sensor frames. The corruptor's AR(1) ρ is per
+        perception frame, so 0.5 s gives the datasets' temporal correlation (keyframes at
+        2 Hz) and a mapper's cost per simulated second falls by the same factor.
     mapper_run: a trained mapper run directory (map_estimator = "mapper" only).
     min_score: mapper queries scoring below this are dropped (map_estimator = "mapper" only;
         default 0.3).
@@ -110,6 +116,7 @@ class ClosedLoopConfig:
     agent_radius_m: float = 50.0
     map_estimator: str = "observation"
     map_uncertainty: str = "full"
+    map_update_s: float = STEP_S
     mapper_run: str | None = None
     min_score: float | None = None
     forecaster: str = "constant_velocity"
@@ -128,7 +135,7 @@ class ClosedLoopConfig:
         import_builtin_backends()
         check_choice("backend", self.backend, ENV_BACKENDS.names())
         check_range("episode_s", self.episode_s, STEP_S, 3600.0)
-        for name in ("history_s", "horizon_s"):
+        for name in ("history_s", "horizon_s", "map_update_s"):
             value = getattr(self, name)
             check_range(name, value, STEP_S, 60.0)
             if abs(value / STEP_S - round(value / STEP_S)) > 1e-6:
@@ -166,6 +173,10 @@ class ClosedLoopConfig:
     @property
     def max_steps(self) -> int:
         return round(self.episode_s / STEP_S)
+
+    @property
+    def map_update_steps(self) -> int:
+        return round(self.map_update_s / STEP_S)
 
 
 def _needs(key: str, value: str | None, switch: str, chosen: str, wanted: str) -> None:

@@ -321,20 +321,22 @@ class ClosedLoopEnv(gym.Env):
             self._route = self._plan_route(lane)
             target, _ = self._route.waypoint(pose[:2])
         waypoint = (target - pose[:2]) @ rot
-        patch = self._extractor.extract(pose)
-        observation = None
-        if self._estimator.needs_observation:
-            boxes = np.concatenate(
-                [
-                    rel[near],
-                    wrap_angle(frame.heading[near] - pose[2])[:, None],
-                    frame.size[near],
-                ],
-                axis=1,
-            )
-            observation = self._corruptor.corrupt(patch, self._noise_rng, boxes)
-        rank = cfg.map_rank if cfg.map_uncertainty == "full" else 0
-        estimate = self._select_map(self._estimator.estimate(patch, observation, rank))
+        if self._steps % cfg.map_update_steps == 0:  # a perception frame
+            patch = self._extractor.extract(pose)
+            observation = None
+            if self._estimator.needs_observation:
+                boxes = np.concatenate(
+                    [
+                        rel[near],
+                        wrap_angle(frame.heading[near] - pose[2])[:, None],
+                        frame.size[near],
+                    ],
+                    axis=1,
+                )
+                observation = self._corruptor.corrupt(patch, self._noise_rng, boxes)
+            rank = cfg.map_rank if cfg.map_uncertainty == "full" else 0
+            self._map = (self._estimator.estimate(patch, observation, rank), pose.copy())
+        estimate = self._select_map(carry_map(*self._map, pose))
         chosen = near[: cfg.max_agents]
         ids = frame.ids[chosen]
         forecast = self._forecaster.forecast(self._history.tracks(ids, pose), estimate)
@@ -406,6 +408,24 @@ class ClosedLoopEnv(gym.Env):
             obs["agent_state"][:a, 2] = wrap_angle(frame.heading[chosen] - frame.ego[2])
             obs["agent_state"][:a, 3:] = frame.velocity[chosen] @ rot
         return obs
+
+
+def carry_map(est: MapEstimate, seen_at: np.ndarray, pose: np.ndarray) -> MapEstimate:
+    """`est`, made in the ego frame of pose `seen_at` (x, y, yaw), in the frame of `pose`:
+    means moved rigidly, covariances and low-rank rows rotated (the same law, new axes)."""
+    if np.array_equal(seen_at, pose):
+        return est
+    # row vectors: p_world = p @ R(seen)ᵀ + t_seen and p_ego = (p_world − t) @ R(pose)
+    m = rotation(float(seen_at[2])).T @ rotation(float(pose[2]))
+    shift = (seen_at[:2] - pose[:2]) @ rotation(float(pose[2]))
+    m32 = m.astype(np.float32)
+    return MapEstimate(
+        classes=est.classes,
+        scores=est.scores,
+        mean=(est.mean @ m32 + shift.astype(np.float32)).astype(np.float32),
+        point_cov=(m32.T @ est.point_cov @ m32).astype(np.float32),
+        lowrank=np.einsum("ji,enjr->enir", m32, est.lowrank).astype(np.float32),
+    )
 
 
 def _reset_options(options: dict[str, Any] | None) -> dict[str, int]:
