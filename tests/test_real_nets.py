@@ -18,7 +18,13 @@ from simbench.errors import DataError
 from simbench.roads import MapClass, make_road_source, sumo
 from simbench.roads.sumo import read_net
 from simbench.scenario import load_scenario
-from tests.sumo_nets import LANE_WIDTH_M, build_plain, cached_net, narrow_lanes
+from tests.sumo_nets import (
+    LANE_WIDTH_M,
+    OLD_LANE_WIDTH_M,
+    build_plain,
+    cached_net,
+    narrow_lanes,
+)
 from tests.test_data_sources import PLUGIN
 
 REPO = Path(__file__).resolve().parent.parent
@@ -59,6 +65,15 @@ def test_gaps_up_to_the_divider_tolerance_are_closed(width, tmp_path):
     assert road_map.drivable_area.contains(shapely.Point(-40.0, 0.0))
     _assert_dividers_on_the_road(road_map)
     assert shapely.get_num_interior_rings(road_map.drivable_area) == 0
+
+
+def test_lane_gaps_are_closed_on_left_hand_nets_too(tmp_path, tmp_path_factory):
+    lefthand = cached_net("lefthand", tmp_path_factory)
+    gaps = read_net(narrow_lanes(lefthand, tmp_path / "gaps.net.xml", OLD_LANE_WIDTH_M))
+    assert _counts(gaps) == _counts(read_net(lefthand))
+    assert shapely.get_num_interior_rings(gaps.drivable_area) == 0
+    assert gaps.drivable_area.contains(shapely.Point(-40.0, 0.0))
+    _assert_dividers_on_the_road(gaps)
 
 
 def test_a_median_wider_than_the_tolerance_stays_outlined(tmp_path):
