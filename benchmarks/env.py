@@ -8,6 +8,11 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   decision; ``pipeline_predictor_sim_s_per_s`` the same with the HiVT-style predictor instead
   of constant velocity (``--predictor RUN``, else a randomly initialised predictor of the
   default HiVT-64 size: throughput does not depend on the weights);
+- ``pipeline_mapper_predictor_sim_s_per_s``: the trained mapper in the loop (``--mapper RUN``,
+  default the quick reference LRPD mapper ``models/reference/quick/mapper-lrpd``) and the
+  predictor; the ``_map_update_0p5`` keys run perception and mapping every 0.5 s instead of
+  every step (``map_update_s``, the map carried by the ego's motion in between), with
+  constant velocity and with mapper + predictor;
 - ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
   fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
 - ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
@@ -24,7 +29,7 @@ stages are simulation (SUMO + reading the vehicles back), map_patch (GT patch), 
 map_estimate, forecaster, safety_metrics and planner, wrapped on the env instance; "other"
 is the rest of the step (observation assembly, lane matching, the bicycle model).
 
-    python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN]
+    python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN] [--mapper RUN]
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ import numpy as np  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
 from simbench.env.planner import LanePlanner  # noqa: E402
+
+REFERENCE_MAPPER = Path(__file__).resolve().parents[1] / "models/reference/quick/mapper-lrpd"
 
 CONFIG = {
     "scenario": "correlated",
@@ -195,6 +202,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--predictor", help="a trained predictor run (default: random weights)")
+    parser.add_argument("--mapper", default=str(REFERENCE_MAPPER), help="a trained mapper run")
     args = parser.parse_args()
     import torch
 
@@ -203,10 +211,22 @@ def main() -> None:
     sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
     vehicles = round((veh_pipe + veh_sim) / 2)
     hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
+    mapper = {"map_estimator": "mapper", "mapper_run": args.mapper}
+    slow_map = {"map_update_s": 0.5}
+    more = {}
     with tempfile.TemporaryDirectory() as tmp:
         run = args.predictor or str(untrained_predictor(Path(tmp)))
         extra = {"forecaster": "predictor", "predictor_run": run}
         pred, pred_cpu, _, pred_stages = pipeline(args.seconds, args.seed, extra)
+        for key, change in (
+            ("pipeline_map_update_0p5", slow_map),
+            ("pipeline_mapper_predictor", {**extra, **mapper}),
+            ("pipeline_mapper_predictor_map_update_0p5", {**extra, **mapper, **slow_map}),
+        ):
+            wall, cpu, _, st = pipeline(args.seconds, args.seed, change)
+            more[f"{key}_sim_s_per_s"] = round(wall, 3)
+            more[f"cpu_{key}_sim_s_per_s"] = round(cpu, 3)
+            more[f"stage_cpu_ms_per_step_{key.removeprefix('pipeline_')}"] = st
     out = {
         "pipeline_sim_s_per_s": round(pipe, 3),
         "sim_only_sim_s_per_s": round(sim, 2),
@@ -222,6 +242,7 @@ def main() -> None:
         "load_average": round(os.getloadavg()[0], 2),
         "stage_cpu_ms_per_step": stages,
         "stage_cpu_ms_per_step_predictor": pred_stages,
+        **more,
     }
     print(json.dumps(out))
 
