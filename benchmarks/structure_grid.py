@@ -55,6 +55,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--half-width", type=float, default=0.03)
+    parser.add_argument("--map-update-s", type=float, default=0.5, help="perception period")
     args = parser.parse_args()
     grid = GridSpec(
         scenarios=tuple(args.scenarios.split(",")),
@@ -64,12 +65,14 @@ def main() -> None:
         episode_s=args.episode_s,
         seed=args.seed,
         half_width=args.half_width,
+        map_update_s=args.map_update_s,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cells = []
     for sc, ell, amp in grid.cells:
-        cache = out / f"{sc}-l{ell:g}-a{amp:g}-n{args.episodes}-s{args.episode_s:g}.json"
+        tag = f"n{args.episodes}-s{args.episode_s:g}-u{args.map_update_s:g}"
+        cache = out / f"{sc}-l{ell:g}-a{amp:g}-{tag}.json"
         if not cache.is_file():
             cell = run_cell(grid, sc, ell, amp, workers=args.workers)
             cache.write_text(json.dumps(cell, indent=2, sort_keys=True))

@@ -52,6 +52,7 @@ def shared_env_config(
         "noise": scenario.noise,
         "episode_s": preset.episode_s,
         "map_rank": map_rank,
+        "map_update_s": preset.map_update_s,
     }
 
 

@@ -91,6 +91,9 @@ class Preset:
     map_train_scenes / map_val_scenes: scenes of the map-matters datasets (patch `map_patch`,
         see `MAP_MATTERS_VARIANTS`); map_predictor_train: [train] overrides of those
         predictors (on top of predictor_train); map_predictor_model: their [model] overrides.
+    map_update_s: the closed loop's perception period (env `map_update_s`): 0.5 s, the
+        datasets' keyframe period, so the noise's temporal correlation and the mappers'
+        inputs are those they were trained on, at a fifth of the mapper's cost.
     structure: the closed-loop grid of Table IV (`simbench.bench.structure`), sized to the
         preset's budget; its rollout seed is derived from the bench seed.
     budget: the wall-time target, for the report; note: a caveat the report prints.
@@ -126,6 +129,7 @@ class Preset:
     map_predictor_train: dict[str, Any] = field(
         default_factory=lambda: {"epochs": 6, "warmup_steps": 50}
     )
+    map_update_s: float = 0.5
     structure: GridSpec = field(
         default_factory=lambda: GridSpec(("correlated",), (0.0, 10.0), (1.0, 4.0), 8, 10.0)
     )

@@ -47,8 +47,9 @@ SIGMAS = {
 @dataclass(frozen=True)
 class GridSpec:
     """The grid: built-in scenario names × length scales ℓ (m) × amplitude factors, with
-    `episodes` paired episodes of `episode_s` seconds per cell, rollout root `seed`, and the
-    target half-width of a paired 95 % interval (the n each cell would need is reported)."""
+    `episodes` paired episodes of `episode_s` seconds per cell, rollout root `seed`, the
+    target half-width of a paired 95 % interval (the n each cell would need is reported),
+    and the env's perception period `map_update_s` (0.5 s: the datasets' keyframes)."""
 
     scenarios: tuple[str, ...]
     length_scales: tuple[float, ...]
@@ -57,6 +58,7 @@ class GridSpec:
     episode_s: float
     seed: int = 0
     half_width: float = 0.03
+    map_update_s: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("scenarios", "length_scales", "amplitudes"):
@@ -69,6 +71,7 @@ class GridSpec:
         check_range("structure grid: episodes", self.episodes, 2, 10**6)
         check_range("structure grid: episode_s", self.episode_s, 1.0, 3600.0)
         check_range("structure grid: half_width", self.half_width, 0.0, 1.0, lo_open=True)
+        check_range("structure grid: map_update_s", self.map_update_s, 0.1, 60.0)
 
     @property
     def cells(self) -> list[tuple[str, float, float]]:
@@ -160,6 +163,7 @@ def run_cell(
         "noise": cell_noise(scenario, length_scale, amplitude),
         "episode_s": grid.episode_s,
         "forecaster": "constant_velocity",
+        "map_update_s": grid.map_update_s,
         **(env or {}),
     }
     spec = RolloutSpec(
