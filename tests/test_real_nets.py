@@ -252,7 +252,9 @@ def test_roads_show_crops_to_a_square_or_a_box(tmp_path, tmp_path_factory, capsy
         (["--bbox", "0,0,10"], "--bbox must be XMIN,YMIN,XMAX,YMAX"),
         (["--bbox", "10,0,0,10"], "XMIN < XMAX"),
         (["--bbox", "0,0,1,1", "--center", "0,0"], "either --bbox or --center"),
-        (["--center", "5000,5000", "--radius", "10"], "the crop lies outside the map"),
+        (["--center", "5000,5000", "--radius", "10"], "the crop holds no map element"),
+        # Inside the map's bounding box, between the arms: nothing to show either.
+        (["--center", "60,-60", "--radius", "5"], "the crop holds no map element"),
         (["--radius", "x"], "invalid float value"),
     ],
 )

@@ -114,10 +114,10 @@ def _show(args: argparse.Namespace) -> int:
     def run(wd: Path) -> int:
         build = build_from_args(args, wd)
         if view is not None:
-            bounds = build.road_map.bounds()
-            if not shapely.box(*view).intersects(shapely.box(*bounds)):
-                shown = ", ".join(f"{v:.1f}" for v in bounds)
-                raise ConfigError(f"the crop lies outside the map (its bounds are {shown})")
+            lines = [shapely.LineString(e.points) for e in build.road_map.elements]
+            if not shapely.intersects(shapely.box(*view), lines).any():
+                shown = ", ".join(f"{v:.1f}" for v in build.road_map.bounds())
+                raise ConfigError(f"the crop holds no map element (the map's bounds: {shown})")
         with atomic_output(out) as tmp:
             plot_road_map(build.road_map, tmp, ego_pose=pose, bev=BevRange(), view=view)
         print(f"wrote {out}")
