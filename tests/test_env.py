@@ -81,8 +81,12 @@ def test_check_env_passes_for_every_registered_id(env_id, config):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
-    # The one warning left is gymnasium's advice to normalise the (physical-unit) action box.
-    assert all("action spaces" in str(w.message) for w in caught)
+    # Left: gymnasium's advice to normalise the (physical-unit) action box, and the small
+    # configs' map truncation (max_map_elements = 8 of a patch's ~30 elements).
+    assert all(
+        "action spaces" in str(w.message) or "more than max_map_elements" in str(w.message)
+        for w in caught
+    )
     env.close()
     assert _children() == []
 

@@ -238,3 +238,28 @@ def test_planner_config_is_validated():
         LanePlanner({"map_samples": 0})
     with pytest.raises(ConfigError, match="unknown key"):
         LanePlanner({"horizon": 3})
+
+
+def test_planner_brakes_hard_for_a_queue_that_appears_close():
+    # Issue 15: rear-ended queues. At 8 m/s a standing car 6 m ahead (box gap) is beyond the
+    # gentle stop (v · 1 s); only the hard stop at max_decel avoids it.
+    planner = LanePlanner(rng=np.random.default_rng(0))
+    obs = _road_obs(agents=[(10.75, 0.0, 0.0)])
+    accel, _ = planner.act(obs)
+    plan = planner.last_plan
+    per_offset = len(planner.config.speed_factors) + 1
+    assert plan.choice % per_offset == per_offset - 1  # the hard stop
+    assert plan.speeds[plan.choice][4] == pytest.approx(8.0 - 6.0 * 0.5)
+    assert accel <= -planner.config.max_brake_jerk * 0.1 + 1e-6  # the braking jerk applies
+
+
+def test_planner_risk_is_not_saturated_by_a_queue_alongside_nor_by_a_follower():
+    # Cars standing in the next lane and a follower close behind sum to more than 1 for
+    # every candidate; a clipped risk could not tell braking for the car ahead from driving on.
+    alongside = [(x, 3.3, 0.0) for x in (-4.0, 2.0)] + [(-7.5, 0.0, 8.0)]
+    planner = LanePlanner(rng=np.random.default_rng(0))
+    obs = _road_obs(agents=[*alongside, (16.0, 0.0, 0.0)])
+    accel, _ = planner.act(obs)
+    collision = planner.last_plan.costs["collision"]
+    assert collision.max() > collision.min() and accel < 0.0
+    assert planner.last_plan.targets[planner.last_plan.choice] < 8.0

@@ -10,12 +10,13 @@ the agents' histories); from then on the env moves the ego with its own bicycle 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
 from simbench.config import from_dict
+from simbench.env.signals import NetworkLinks
 from simbench.errors import SimbenchError
 from simbench.registry import Registry
 from simbench.roads.source import RoadBuild
@@ -34,6 +35,8 @@ class Frame:
     ego: (4,) float64 (x, y, yaw, speed) of the ego's centre; ego_size: (2,) (length, width).
     ids: (A,) int64, the other vehicles' ids, stable within an episode (first-seen order).
     position: (A, 2) centres; heading: (A,); velocity: (A, 2) of the centre; size: (A, 2).
+    signals: traffic light id -> SUMO state string (one character per controlled link, see
+    `simbench.env.signals`); empty without traffic lights.
     """
 
     ego: np.ndarray
@@ -43,6 +46,7 @@ class Frame:
     heading: np.ndarray
     velocity: np.ndarray
     size: np.ndarray
+    signals: dict[str, str] = field(default_factory=dict)
 
     @property
     def boxes(self) -> np.ndarray:
@@ -69,6 +73,8 @@ class SimBackend(ABC):
         self.config = config
         # Facts about the last `start` that reset() adds to its info (e.g. traffic redraws).
         self.start_info: dict[str, Any] = {}
+        # The network's turnarounds and signalised connections, known after `start`.
+        self.links = NetworkLinks()
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SimBackend:

@@ -70,7 +70,9 @@ class ClosedLoopConfig:
     episode_s: episode length, seconds (truncation).
     history_s / horizon_s: agent history given to the forecaster and forecast horizon (F
         steps of 0.1 s), seconds.
-    max_agents / max_map_elements: padding sizes of the observation (nearest first).
+    max_agents / max_map_elements: padding sizes of the observation (nearest first); a patch
+        with more map elements than max_map_elements keeps the nearest and warns (once).
+    max_signals: traffic-light stop lines on the route ahead in the observation.
     map_rank: R, low-rank columns per map element in the observation.
     num_modes: K forecast modes.
     agent_radius_m: other vehicles farther than this from the ego are not observed.
@@ -110,7 +112,8 @@ class ClosedLoopConfig:
     history_s: float = 2.0
     horizon_s: float = 3.0
     max_agents: int = 16
-    max_map_elements: int = 48
+    max_map_elements: int = 128
+    max_signals: int = 4
     map_rank: int = 16
     num_modes: int = 6
     agent_radius_m: float = 50.0
@@ -142,6 +145,7 @@ class ClosedLoopConfig:
                 raise ConfigError(f"{name} = {value} must be a whole number of 0.1 s steps")
         check_range("max_agents", self.max_agents, 1, 256)
         check_range("max_map_elements", self.max_map_elements, 1, 1024)
+        check_range("max_signals", self.max_signals, 1, 64)
         check_range("map_rank", self.map_rank, 1, 256)
         check_range("num_modes", self.num_modes, 1, 64)
         check_range("agent_radius_m", self.agent_radius_m, 0.0, 1000.0, lo_open=True)

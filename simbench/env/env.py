@@ -10,14 +10,17 @@ padded map estimate with its uncertainty, and the padded forecasts (`simbench.en
 `info["metrics"]` has the step's safety values; the final step's `info["episode"]` has the
 episode summary with the composite score (`simbench.metrics.safety`).
 
-Navigation: at reset a route is planned on the ground-truth lane graph (avoiding dead ends,
-`simbench.env.route`); the observation's ``route`` is the point 25 m ahead on it, the only
-ground truth the ego gets besides the lane's speed limit. If the ego strays more than 3 m from
-the route, a new one is planned from where it is.
+Navigation: at reset a route is planned on the ground-truth lane graph (avoiding dead ends
+and turnarounds, `simbench.env.route`); the observation's ``route`` is the point 25 m ahead on
+it, the only ground truth the ego gets besides the lane's speed limit and the traffic lights'
+stop lines on the route ahead with their states (``signal_*``, SUMO backend,
+`simbench.env.signals`). If the ego strays more than 3 m from the route, a new one is planned
+from where it is. Entering a connection on red counts as a red-light violation.
 
 Episode end: terminated on a collision, on the ego's centre leaving the drivable area (both
-switchable), or at the end of a dead-end lane ("end_of_road": when the next step would take
-its front past the lane's end, or standing within 20 m of it); truncated after `episode_s`.
+switchable), or at the end of a dead-end lane (no successor but turnarounds; "end_of_road":
+when the next step would take its front past the lane's end, or standing within 20 m of it);
+truncated after `episode_s`.
 `step` after the end raises `EpisodeStateError`; `reset` starts a new episode.
 
 Seeds: ``reset(seed=s)`` spawns independent road, traffic and noise seeds from
@@ -28,6 +31,7 @@ the spawned ones, e.g. to run many traffic draws on one road.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -47,6 +51,7 @@ from simbench.env.history import TrackHistory
 from simbench.env.map_estimators import MAP_ESTIMATORS, MapEstimator
 from simbench.env.roads import cached_build
 from simbench.env.route import Route, RouteGraph
+from simbench.env.signals import CrossingWatch, NetworkLinks, observe_signals
 from simbench.env.spaces import (
     action_space,
     clip_observation,
@@ -120,9 +125,11 @@ class ClosedLoopEnv(gym.Env):
         self._history = TrackHistory(cfg.history_steps + 1)
         self._scorer = EpisodeScorer()
         self._build: RoadBuild | None = None
+        self._links: NetworkLinks | None = None
         self._road: RoadContext | None = None
         self._extractor: PatchExtractor | None = None
         self._state = "idle"  # idle (no episode) | running | done
+        self._warned_truncation = False
 
     # --- configuration ----------------------------------------------------------------------
     @classmethod
@@ -174,12 +181,14 @@ class ClosedLoopEnv(gym.Env):
         self._noise_rng = np.random.default_rng(opts.get("noise_seed", noise_ss))
         self._state = "idle"
         build = cached_build(self._road_source, road_seed)
-        if build is not self._build:
-            self._road = RoadContext(build.road_map)
-            self._extractor = PatchExtractor(build.road_map, self.bev, self.num_points)
-            self._routes = RouteGraph(build.road_map)
-            self._build = build
         frames = self._backend.start(build, traffic_rng, cfg.history_steps, cfg.episode_s)
+        links = self._backend.links  # known once the simulator has loaded the network
+        if build is not self._build or links is not self._links:
+            self._road = RoadContext(build.road_map, turnarounds=links.turnarounds)
+            self._extractor = PatchExtractor(build.road_map, self.bev, self.num_points)
+            self._routes = RouteGraph(build.road_map, links.turnarounds)
+            self._build, self._links = build, links
+        self._crossings = CrossingWatch(links)
         self._history.reset(frames)
         self._corruptor.reset(self._noise_rng, build.road_map)
         current = frames[-1]
@@ -216,6 +225,7 @@ class ClosedLoopEnv(gym.Env):
         self._steps += 1
         self._history.push(frame)
         lane = self._match(ego)
+        ran_red = self._crossings.ran_red(self._road.lane_ids[lane.lane], frame.signals)
         obs, record = self._observe(frame, lane)
         self._last_obs = obs
         velocity = cfg.kinematics.velocity(ego, steer)
@@ -230,6 +240,7 @@ class ClosedLoopEnv(gym.Env):
                 agent_velocity=frame.velocity,
                 lane=lane,
                 forecast=record,
+                ran_red_light=ran_red,
             )
         )
         assert self._road is not None
@@ -299,7 +310,8 @@ class ClosedLoopEnv(gym.Env):
 
     def _plan_route(self, lane: LaneMatch) -> Route:
         length = lane.speed_limit * self.config.episode_s + ROUTE_MARGIN_M
-        return Route(self._routes, self._routes.plan(lane.lane, self._route_rng, length))
+        lanes = self._routes.plan(lane.lane, self._route_rng, length)
+        return Route(self._routes, lanes, self._links)
 
     def _match(self, ego: np.ndarray) -> LaneMatch:
         assert self._road is not None
@@ -342,6 +354,8 @@ class ClosedLoopEnv(gym.Env):
         forecast = self._forecaster.forecast(self._history.tracks(ids, pose), estimate)
         obs = self._pack(frame, lane, estimate, chosen, rel, rot, forecast)
         obs["route"][:] = waypoint
+        s_ego, _ = self._route.locate(pose[:2])
+        observe_signals(obs, self._route.signals, s_ego, self._links, frame.signals, pose)
         clip_observation(obs, self.observation_space)
         world = ego_to_world(forecast.loc, pose) if len(ids) else forecast.loc
         return obs, ForecastRecord(ids=ids, loc=world)
@@ -352,6 +366,15 @@ class ClosedLoopEnv(gym.Env):
         e = len(est.classes)
         order = np.argsort(np.linalg.norm(est.mean, axis=-1).min(-1), kind="stable") if e else []
         keep = np.asarray(order, np.int64)[: cfg.max_map_elements]
+        if e > cfg.max_map_elements and not self._warned_truncation:
+            self._warned_truncation = True
+            warnings.warn(
+                f"a map estimate has {e} elements, more than max_map_elements = "
+                f"{cfg.max_map_elements}: the farthest are left out of the observation (raise "
+                "max_map_elements to keep them)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         cov = est.point_cov[keep]
         lowrank = np.zeros((len(keep), self.num_points, 2, cfg.map_rank), np.float32)
         if cfg.map_uncertainty == "full":

@@ -14,31 +14,41 @@ Each call:
    lane's centre (right-hand traffic: a line on the right is shifted left); without any line:
    straight ahead.
 2. **Candidates**: every lateral offset from the reference × every target speed (a fraction
-   of min(speed limit, `max_speed`, the curve speed √(a_lat,max / κ) of the path ahead)).
+   of min(speed limit, `max_speed`, the curve speed √(a_lat,max / κ) of the path ahead)),
+   and per offset a hard stop at `max_decel`.
    Lateral motion is a quintic from the ego's current offset and lateral velocity to the
    target offset over `lateral_time_s`; speed changes at a constant rate clipped to
    [−max_decel, max_accel] until the target is reached; positions every 0.1 s for the
    forecast horizon F (Frenet → ego frame along the reference).
-3. **Collision risk** against the forecast mixture: the ego and every agent are three discs
+3. **Traffic lights**: a red light on the route ahead (``obs["signal_*"]``) is a virtual
+   obstacle at its stop line — a standing 1 m × 2 m box just beyond the line, forecast with
+   certainty — so the collision risk below stops the ego before it; unless the ego can no
+   longer stop (front beyond the braking distance at `max_decel`), when it goes on. A yellow
+   light is an obstacle only while the ego can stop comfortably (at `STOP_DECEL`).
+4. **Collision risk** against the forecast mixture: the ego and every agent are three discs
    along their axes that cover their boxes (an agent that stays put, whose heading its
    forecast does not tell, is taken parallel to the reference path, or to its reported yaw
    when the observation has agent states); for each candidate, agent,
    mode and time, the gap between the nearest discs is turned into an overlap probability
-   with the mode's Laplace scales — 1 when the discs overlap, else exp(−gap / b), b the
+   with the mode's Laplace scales — 1 plus the overlap depth (m) when the discs overlap, so
+   that deeper is worse, else exp(−gap / b), b the
    scale projected on the ego–agent direction (the Laplace tail mass beyond the gap,
-   doubled) — and the risk is max over time of Σ_agents Σ_modes π·p, clipped to 1.
-4. **Lane-departure risk** under the map distribution: S samples of every estimated boundary
+   doubled) — and the risk is max over time of Σ_agents Σ_modes π·p: an expected count of
+   overlaps, not clipped, since in a queue many agents alongside sum to 1 for every
+   candidate and a clipped risk could not tell braking for the car ahead from driving on.
+   Agents whose centre is behind the ego's rear are followers and not counted.
+5. **Lane-departure risk** under the map distribution: S samples of every estimated boundary
    x = μ + √D ⊙ z₁ + L z₂ (low-rank + diagonal where the estimate has a factor, the diagonal
    alone otherwise, D = diag(marginal) − rowsum(L²)); a candidate leaves the road in a sample
    when one of its covering discs (+ margin) touches a sampled boundary segment; the risk is
    the mean over samples of 1 − t/T, t the first such time (so leaving sooner is worse, and
    where leaving is unavoidable — a dead end — braking still helps). Boundary segments that
    cannot be reached even at 4σ are pruned first.
-5. **Cost** = w_col·collision + w_road·departure + w_prog·(1 − progress) + w_comf·comfort +
+6. **Cost** = w_col·collision + w_road·departure + w_prog·(1 − progress) + w_comf·comfort +
    w_off·|offset| / 1 m + w_switch·([offset ≠ previous] + [speed ≠ previous]), progress =
    distance along the reference / (target speed · horizon), comfort = peak lateral
    acceleration / 3 m/s² + |longitudinal acceleration| / 3 m/s².
-6. **Tracking**: pure pursuit of the reference shifted by the chosen offset (look-ahead
+7. **Tracking**: pure pursuit of the reference shifted by the chosen offset (look-ahead
    max(3 m, 0.6 s · v) along it) gives the steering; a P controller on the chosen candidate's
    speed 0.5 s ahead gives the acceleration; both are rate-limited (jerk, steering rate) and
    clipped to the action box.
@@ -56,10 +66,16 @@ import numpy as np
 
 from simbench.config import check_range, from_dict
 from simbench.env.planner_candidates import DT as _DT
-from simbench.env.planner_candidates import _lateral_accel, _longitudinal_accel, candidates
+from simbench.env.planner_candidates import (
+    _lateral_accel,
+    _longitudinal_accel,
+    candidate_factors,
+    candidates,
+)
 from simbench.env.planner_path import STEP_M as _STEP_M
 from simbench.env.planner_path import _curve_speed, _project, reference_path
 from simbench.env.planner_risk import collision_risk, departure_risk
+from simbench.env.signals import RED, YELLOW
 from simbench.errors import ConfigError
 from simbench.registry import Registry
 
@@ -79,9 +95,11 @@ class PlannerConfig:
     centerline_search_m: centerlines farther than this from the ego are not followed.
     lookahead_time_s / min_lookahead_m: pure pursuit look-ahead. speed_gain: 1/s.
     max_jerk: rate limit of the commanded acceleration, m/s³; max_brake_jerk replaces it
-        for braking when the chosen candidate's collision risk exceeds emergency_risk.
+        for braking when the chosen candidate's collision risk exceeds emergency_risk or it
+        is a hard stop.
         max_steer_rate: rad/s.
     wheelbase: of the ego, for pure pursuit.
+    obey_signals: stop at red (and yellow) lights, module docstring.
     """
 
     lateral_offsets: tuple[float, ...] = (-0.6, -0.3, 0.0, 0.3, 0.6)
@@ -110,6 +128,7 @@ class PlannerConfig:
     emergency_risk: float = 0.3
     max_steer_rate: float = 0.6
     wheelbase: float = 2.7
+    obey_signals: bool = True
 
     def __post_init__(self) -> None:
         if not self.lateral_offsets or not self.speed_factors:
@@ -159,6 +178,51 @@ class Plan:
 
 
 PLANNERS: Registry[type] = Registry("planner")
+# A yellow light stops the ego only where it can brake to the line at this rate (m/s²).
+STOP_DECEL = 3.0
+STOP_BOX = (1.0, 2.0)  # length, width (m) of a red light's virtual obstacle
+
+
+def with_stop_lines(
+    obs: dict[str, np.ndarray], ref: np.ndarray, speed: float, length: float, max_decel: float
+) -> dict[str, np.ndarray]:
+    """`obs` with one more agent: a standing box just beyond the stop line of the nearest red
+    (or stoppable yellow) light ahead, when the ego can still stop before it (see the module
+    docstring); `obs` itself when there is none. `ref` (P, 2) orients the box."""
+    if "signal_mask" not in obs:
+        return obs
+    for k in np.flatnonzero(np.asarray(obs["signal_mask"]) > 0):
+        state = int(obs["signal_state"][k])
+        front = float(obs["signal_distance"][k]) - 0.5 * length
+        if state == RED and front >= speed**2 / (2.0 * max_decel):
+            break
+        if state == YELLOW and front >= speed**2 / (2.0 * STOP_DECEL):
+            break
+        if front >= 0.0 and state in (RED, YELLOW):
+            return obs  # too late to stop for the nearest: it is crossed, and nothing beyond
+    else:
+        return obs
+    point = np.asarray(obs["signal_points"][k], np.float64)
+    tangent = np.array([1.0, 0.0])
+    if len(ref) >= 2:
+        j = int(np.clip(np.linalg.norm(ref - point, axis=1).argmin(), 0, len(ref) - 2))
+        tangent = (ref[j + 1] - ref[j]) / max(float(np.linalg.norm(ref[j + 1] - ref[j])), 1e-9)
+    centre = point + 0.5 * STOP_BOX[0] * tangent
+    out = dict(obs)
+    horizon = obs["forecast_loc"].shape[2]
+    modes = obs["forecast_prob"].shape[1]
+
+    def add(key: str, row: np.ndarray) -> None:
+        out[key] = np.concatenate([np.asarray(obs[key]), row[None].astype(obs[key].dtype)])
+
+    add("agent_mask", np.array(1))
+    add("agent_size", np.array(STOP_BOX))
+    add("forecast_loc", np.broadcast_to(centre, (modes, horizon, 2)))
+    add("forecast_prob", np.eye(1, modes)[0])
+    add("forecast_scale", np.full((modes, horizon, 2), 0.05))
+    if "agent_state" in obs:
+        add("agent_state", np.array([*centre, np.arctan2(tangent[1], tangent[0]), 0.0, 0.0]))
+    return out
 
 
 @PLANNERS.register("lane")
@@ -225,8 +289,11 @@ class LanePlanner:
         paths, speeds, offsets, targets = candidates(
             ref, s_ref, s0, d0, heading0, speed, desired, horizon, cfg
         )
-        factors = np.tile(np.asarray(cfg.speed_factors, np.float64), len(cfg.lateral_offsets))
-        collision = collision_risk(paths, obs, length, width, cfg.margin_m, ref)
+        factors = np.tile(candidate_factors(cfg), len(cfg.lateral_offsets))
+        agents = obs
+        if cfg.obey_signals:
+            agents = with_stop_lines(obs, ref, speed, length, cfg.max_decel)
+        collision = collision_risk(paths, agents, length, width, cfg.margin_m, ref)
         departure = departure_risk(
             paths,
             points,
@@ -262,7 +329,10 @@ class LanePlanner:
         self.last_plan = Plan(
             paths, speeds, offsets, targets, costs | {"total": total}, choice, ref, source
         )
-        emergency = collision[choice] > cfg.emergency_risk
+        # The hard stop (last of an offset's candidates) needs the braking jerk to be one.
+        per_offset = len(cfg.speed_factors) + 1
+        hard_stop = choice % per_offset == per_offset - 1
+        emergency = collision[choice] > cfg.emergency_risk or hard_stop
         return self._track(ref, s_ref, s0, float(offsets[choice]), speeds[choice], speed, emergency)
 
     def _track(

@@ -25,12 +25,19 @@ def candidates(
     cfg: PlannerConfig,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Candidate trajectories: paths (C, T, 2) ego frame at t = 0.1 … T·0.1 s, speeds (C, T),
-    target offsets (C,), target speeds (C,); C = offsets × speed factors."""
-    offsets = np.repeat(np.asarray(cfg.lateral_offsets, np.float64), len(cfg.speed_factors))
-    targets = np.tile(np.asarray(cfg.speed_factors, np.float64), len(cfg.lateral_offsets))
-    targets = targets * desired
+    target offsets (C,), target speeds (C,); C = offsets × (speed factors + 1).
+
+    Per offset, the speed factors reach their target within `accel_time_s`, and one more
+    candidate brakes to a stop at `max_decel`: without it the hardest braking on offer is
+    the gentle stop (v / accel_time_s, 3 m/s² from 6 m/s), which stops only after v · 1 s and
+    rear-ends a queue that appears closer."""
+    factors = candidate_factors(cfg)
+    offsets = np.repeat(np.asarray(cfg.lateral_offsets, np.float64), len(factors))
+    targets = np.tile(factors, len(cfg.lateral_offsets)) * desired
+    hard = np.tile(np.arange(len(factors)) == len(factors) - 1, len(cfg.lateral_offsets))
     t = np.arange(1, horizon + 1) * DT
     rate = np.clip((targets - speed) / cfg.accel_time_s, -cfg.max_decel, cfg.max_accel)
+    rate = np.where(hard, -cfg.max_decel, rate)
     v = speed + rate[:, None] * t
     v = np.where(
         rate[:, None] >= 0, np.minimum(v, targets[:, None]), np.maximum(v, targets[:, None])
@@ -55,6 +62,12 @@ def candidates(
     norm = np.maximum(np.hypot(tx, ty), 1e-9)
     paths = np.stack([xs - d * ty / norm, ys + d * tx / norm], -1)
     return paths, v, offsets, targets
+
+
+def candidate_factors(cfg: PlannerConfig) -> np.ndarray:
+    """The speed factors of one offset's candidates: `cfg.speed_factors`, then 0 for the
+    hard stop (see `candidates`)."""
+    return np.asarray([*cfg.speed_factors, 0.0], np.float64)
 
 
 def _quintic(tau: np.ndarray) -> np.ndarray:

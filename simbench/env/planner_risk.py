@@ -44,13 +44,18 @@ def collision_risk(
     margin: float,
     reference: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Risk (C,) of the candidates `paths` (C, T, 2) against the forecast mixture in `obs`.
+    """Risk (C,) of the candidates `paths` (C, T, 2) against the forecast mixture in `obs`:
+    the most overlapping (agent, mode) probability mass at one time, which exceeds 1 where
+    several agents are close (`simbench.env.planner`).
 
     An agent that stays put has no direction in its forecast: its heading is taken from
     ``obs["agent_state"]`` when the observation has it, else from the `reference` path (P, 2)
     at its nearest point (vehicles stand along the road), else it is one disc of half its
     diagonal."""
     mask = np.asarray(obs["agent_mask"]) > 0
+    # Followers are theirs to avoid (SUMO drives them to keep their gap; nuPlan's at-fault
+    # convention): counted, they make braking for the car ahead look dangerous.
+    mask &= np.asarray(obs["forecast_loc"])[:, 0, 0, 0] >= -0.5 * length
     c, t = paths.shape[:2]
     if not mask.any():
         return np.zeros(c)
@@ -97,9 +102,11 @@ def collision_risk(
     centre = paths[:, None, None] - loc[None]  # (C, A, K, T, 2)
     u = centre / np.maximum(_norm(centre), 1e-6)[..., None]
     b = np.sqrt(((u * scale[None]) ** 2).sum(-1)) + 1e-3
-    p = np.where(gap <= 0.0, 1.0, np.exp(-np.maximum(gap, 0.0) / b))
+    # Overlapping discs: 1 plus the depth (m), so that driving deeper into a car that the
+    # (conservative) discs already touch still costs more than standing.
+    p = np.where(gap <= 0.0, 1.0 - gap, np.exp(-np.maximum(gap, 0.0) / b))
     risk = (p * prob[None, :, :, None]).sum(axis=(1, 2))  # (C, T)
-    return np.minimum(risk.max(1), 1.0)
+    return risk.max(1)
 
 
 def _still_heading(

@@ -40,6 +40,7 @@ REPORTED = (
     "score",
     "collision",
     "offroad",
+    "red_light",
     "progress_m",
     "progress_ratio",
     "min_ttc_s",
@@ -273,7 +274,7 @@ def summarize(
         rng = np.random.default_rng(spec.seed)
         metrics = {}
         for m in REPORTED:
-            vals = np.array([_num(rows[e][m]) for e in sorted(rows)], np.float64)
+            vals = np.array([_num(rows[e].get(m)) for e in sorted(rows)], np.float64)
             vals = vals[np.isfinite(vals)]
             lo, hi = bootstrap_ci(vals, rng)
             mean = float(vals.mean()) if len(vals) else float("nan")
@@ -283,8 +284,9 @@ def summarize(
             base = table[baseline]
             for m in REPORTED:
                 eps = sorted(set(rows) & set(base))
-                # None (a metric without data in that episode) drops the pair, as NaN does
-                d = np.array([_num(rows[e][m]) - _num(base[e][m]) for e in eps], np.float64)
+                # None or absent (a metric without data in that episode, or one an older
+                # journal did not record) drops the pair, as NaN does
+                d = np.array([_num(rows[e].get(m)) - _num(base[e].get(m)) for e in eps], np.float64)
                 d = d[np.isfinite(d)]
                 lo, hi = bootstrap_ci(d, rng)
                 paired[m] = {

@@ -6,12 +6,18 @@ take at a junction, while the lane itself must still come from the estimated map
 avoid dead ends where the graph allows: every lane's *reach* (the longest drive from its start
 before a dead end, capped at `REACH_CAP_M`) is computed once per road by relaxation over the
 successor lists, and each branch takes a successor of maximal reach (ties broken by the rng).
+
+Routes never take a turnaround (a U-turn connection, SUMO's ``dir="t"``, from the backend's
+`NetworkLinks`): the ego's bicycle model cannot make the tight turn, and city cut-outs end in
+them. Where another successor exists it is taken; a lane whose only continuations are
+turnarounds is a dead end, the end of the road (`RoadContext` agrees).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from simbench.env.signals import Link, NetworkLinks, route_signals
 from simbench.roads.types import RoadMap
 
 REACH_CAP_M = 2000.0
@@ -21,12 +27,15 @@ WAYPOINT_AHEAD_M = 25.0
 class RouteGraph:
     """Lane lengths, successors and reach of a road map's lane graph (lanes by index)."""
 
-    def __init__(self, road_map: RoadMap) -> None:
+    def __init__(self, road_map: RoadMap, turnarounds: frozenset[Link] = frozenset()) -> None:
         lanes = road_map.lane_graph.lanes
         index = {ln.id: i for i, ln in enumerate(lanes)}
         self.lanes = lanes
         self.length = np.array([ln.length for ln in lanes])
-        self.successors = [np.array([index[s] for s in ln.successors], np.int64) for ln in lanes]
+        self.successors = [
+            np.array([index[s] for s in ln.successors if (ln.id, s) not in turnarounds], np.int64)
+            for ln in lanes
+        ]
         width = max((len(s) for s in self.successors), default=0)
         succ = np.full((len(lanes), max(width, 1)), -1, np.int64)
         for i, s in enumerate(self.successors):
@@ -55,31 +64,48 @@ class RouteGraph:
 
 
 class Route:
-    """A planned lane sequence as one world polyline; `waypoint` gives the point ahead."""
+    """A planned lane sequence as one world polyline; `waypoint` gives the point ahead, and
+    `signals` the traffic-light controlled connections on it."""
 
-    def __init__(self, graph: RouteGraph, lanes: list[int]) -> None:
+    def __init__(
+        self, graph: RouteGraph, lanes: list[int], links: NetworkLinks | None = None
+    ) -> None:
         self.lanes = lanes
         pts = np.concatenate([graph.lanes[i].centerline for i in lanes])
         keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
         self.points = pts[keep]
         seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.signals = route_signals(
+            [graph.lanes[i].id for i in lanes],
+            [graph.lanes[i].centerline[-1] for i in lanes],
+            [float(graph.length[i]) for i in lanes],
+            links or NetworkLinks(),
+        )
 
-    def waypoint(self, xy: np.ndarray, ahead: float = WAYPOINT_AHEAD_M) -> tuple[np.ndarray, float]:
-        """The world point (2,) `ahead` metres along the route past the projection of `xy`
-        (2,), and the distance of `xy` from the route (m)."""
+    def locate(self, xy: np.ndarray) -> tuple[float, float]:
+        """The arclength (m) of the projection of `xy` (2,) on the route, and the distance of
+        `xy` from the route (m)."""
         a, d = self.points[:-1], np.diff(self.points, axis=0)
         dd = np.maximum((d * d).sum(1), 1e-12)
         t = np.clip(((xy - a) * d).sum(1) / dd, 0.0, 1.0)
         dist = np.linalg.norm(a + t[:, None] * d - xy, axis=1)
         j = int(np.argmin(dist))
-        target = self.s[j] + t[j] * np.sqrt(dd[j]) + ahead
+        return float(self.s[j] + t[j] * np.sqrt(dd[j])), float(dist[j])
+
+    def waypoint(self, xy: np.ndarray, ahead: float = WAYPOINT_AHEAD_M) -> tuple[np.ndarray, float]:
+        """The world point (2,) `ahead` metres along the route past the projection of `xy`
+        (2,), and the distance of `xy` from the route (m)."""
+        s, dist = self.locate(xy)
+        target = s + ahead
+        d = np.diff(self.points, axis=0)
+        dd = np.maximum((d * d).sum(1), 1e-12)
         if target <= self.s[-1]:
             x = np.interp(target, self.s, self.points[:, 0])
             y = np.interp(target, self.s, self.points[:, 1])
-            return np.array([x, y]), float(dist[j])
+            return np.array([x, y]), dist
         tail = d[-1] / np.sqrt(dd[-1])
-        return self.points[-1] + (target - self.s[-1]) * tail, float(dist[j])
+        return self.points[-1] + (target - self.s[-1]) * tail, dist
 
 
 __all__ = ["REACH_CAP_M", "WAYPOINT_AHEAD_M", "Route", "RouteGraph"]

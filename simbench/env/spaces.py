@@ -1,8 +1,8 @@
 """The env's observation and action spaces, fixed by the config.
 
 Observation (a `gymnasium.spaces.Dict`; E = max_map_elements, N = points per element,
-R = map_rank, A = max_agents, K = num_modes, F = horizon steps; ego frame: x forward, y left,
-metres; float32 unless stated):
+R = map_rank, A = max_agents, K = num_modes, F = horizon steps, S = max_signals; ego frame:
+x forward, y left, metres; float32 unless stated):
 
 ====================  ==============  ========================================================
 key                   shape           content
@@ -22,7 +22,15 @@ forecast_loc          (A, K, F, 2)    mode means of future positions (0.1 s … 
 forecast_prob         (A, K)          mode probabilities
 forecast_scale        (A, K, F, 2)    Laplace scales along x and y
 agent_state           (A, 5)          [x, y, yaw, vx, vy] now (only with include_agent_states)
+signal_mask           (S,) int8       1 for traffic-light stop lines on the route ahead (within
+                                      100 m, nearest first)
+signal_state          (S,) int64      `SIGNAL_STATES` index: 0 red, 1 yellow, 2 green, 3 off
+signal_points         (S, 2)          the stop line's centre (end of the approach lane)
+signal_distance       (S,)            metres to it along the route
 ====================  ==============  ========================================================
+
+S = max_signals. Signals come from the SUMO backend's traffic lights
+(`simbench.env.signals`); other backends leave them empty.
 
 Action: Box([−max_brake, −max_steer], [max_accel, max_steer]) float32 — longitudinal
 acceleration (m/s²) and front steering angle (rad) of the bicycle model.
@@ -34,6 +42,7 @@ import numpy as np
 from gymnasium import spaces
 
 from simbench.env.config import ClosedLoopConfig
+from simbench.env.signals import SIGNAL_STATES
 from simbench.perception.config import NUM_CLASSES
 
 EGO_FIELDS = ("speed", "accel", "steering", "yaw_rate", "speed_limit", "length", "width")
@@ -73,6 +82,11 @@ def observation_space(cfg: ClosedLoopConfig, num_points: int) -> spaces.Dict:
     }
     if cfg.include_agent_states:
         items["agent_state"] = _box((a, 5), -p, p)
+    g = cfg.max_signals
+    items["signal_mask"] = spaces.MultiBinary(g)
+    items["signal_state"] = spaces.Box(0, len(SIGNAL_STATES) - 1, (g,), np.int64)
+    items["signal_points"] = _box((g, 2), -p, p)
+    items["signal_distance"] = _box((g,), 0.0, p)
     return spaces.Dict(items)
 
 

@@ -18,7 +18,10 @@ to it and react to its speed (SUMO derives the ego's speed from the distance it 
 Where the ego's front bumper is beyond the edge of every lane, SUMO is given the nearest point
 on the nearest lane instead: SUMO 1.28 segfaults when a vehicle moved this way leaves the
 network with traffic around (`_on_network`). SUMO's own collision handling is off
-(``--collision.action none``); the env scores collisions itself.
+(``--collision.action none``); the env scores collisions itself. At the first start on a
+network the backend reads its turnarounds and traffic-light controlled connections from SUMO
+(`network_links`, the backend's `links`); every frame carries the lights' states
+(``Frame.signals``, one subscription per light).
 
 Interface (``traffic.interface``, `simbench.traffic.sumo_connection`): ``libsumo`` (the
 default) runs SUMO in this process, one simulation per process (a C++ singleton): a backend
@@ -43,6 +46,7 @@ import numpy as np
 
 from simbench.config import check_range
 from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
+from simbench.env.signals import NetworkLinks
 from simbench.errors import ConfigError, InputFileError, SimbenchError
 from simbench.roads.source import RoadBuild
 from simbench.traffic.sumo import (
@@ -149,6 +153,7 @@ class SumoBackend(SimBackend):
         self._release: weakref.finalize | None = None
         self._ids: dict[str, int] = {}
         self._size = np.array([5.0, 1.8])
+        self._links_of: Path | None = None  # the network `links` were read from
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(
@@ -231,6 +236,10 @@ class SumoBackend(SimBackend):
         self._release = weakref.finalize(self, _release, ls)
         self._ids = {}
         try:
+            if self._links_of != net:
+                self.links, self._links_of = network_links(ls), net
+            for tls in self.links_lights():
+                ls.trafficlight.subscribe(tls, [ls.TL_RED_YELLOW_GREEN_STATE])
             return self._warm_up(ls, rng, history_steps, episode_s)
         except ls.errors as exc:
             self.close()
@@ -319,15 +328,25 @@ class SumoBackend(SimBackend):
                     [ls.VAR_POSITION, ls.VAR_ANGLE, ls.VAR_SPEED, ls.VAR_LENGTH, ls.VAR_WIDTH],
                 )
             results = ls.vehicle.getAllSubscriptionResults()
+            lights = ls.trafficlight.getAllSubscriptionResults() if self.links.signals else {}
         except ls.errors as exc:
             self.close()
             raise SimulatorError(
                 f"SUMO failed mid-episode ({exc or type(exc).__name__}); call reset()"
             ) from None
-        return self._frame(ls, results, ego)
+        signals = {t: r[ls.TL_RED_YELLOW_GREEN_STATE] for t, r in lights.items()}
+        return self._frame(ls, results, ego, signals)
+
+    def links_lights(self) -> list[str]:
+        """Ids of the traffic lights that control a connection of the network."""
+        return sorted({tls for tls, _ in self.links.signals.values()})
 
     def _frame(
-        self, ls: SumoConnection, results: dict[str, dict[int, Any]], ego: np.ndarray | None
+        self,
+        ls: SumoConnection,
+        results: dict[str, dict[int, Any]],
+        ego: np.ndarray | None,
+        signals: dict[str, str],
     ) -> Frame | None:
         if EGO_ID not in results:
             return None
@@ -360,7 +379,27 @@ class SumoBackend(SimBackend):
             heading=heading[others],
             velocity=state[others, 3:4] * direction[others],
             size=state[others, 4:6],
+            signals=signals,
         )
+
+
+def network_links(ls: SumoConnection) -> NetworkLinks:
+    """The turnarounds and traffic-light controlled connections of the loaded network, keyed
+    as the lane graph links lanes (`simbench.env.signals`)."""
+    turnarounds = set()
+    for lane in ls.lane.getIDList():
+        if lane.startswith(":"):
+            continue
+        for link in ls.lane.getLinks(lane):
+            to_lane, via, direction = link[0], link[4], link[6]
+            if direction == "t":
+                turnarounds.add((lane, via or to_lane))
+    signals = {}
+    for tls in ls.trafficlight.getIDList():
+        for index, group in enumerate(ls.trafficlight.getControlledLinks(tls)):
+            for from_lane, to_lane, via in group:
+                signals[(from_lane, via or to_lane)] = (tls, index)
+    return NetworkLinks(frozenset(turnarounds), signals)
 
 
 def _settled(ls: SumoConnection) -> bool:
@@ -393,4 +432,4 @@ def _on_network(ls: SumoConnection, xy: np.ndarray) -> np.ndarray:
     return xy if dist <= half else centre + off * (max(half, 0.0) / dist)
 
 
-__all__ = ["EGO_ID", "SumoBackend", "SumoEnvConfig"]
+__all__ = ["EGO_ID", "SumoBackend", "SumoEnvConfig", "network_links"]

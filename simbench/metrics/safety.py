@@ -32,6 +32,9 @@ Metrics (per episode):
   around the ego, ego frame): ``agents_in_patch_mean`` per step and ``alone_max_s``, the
   longest time with none. When that reaches `ALONE_WARN_S`, a `RuntimeWarning` (once per
   process) says the traffic is too sparse for the network.
+- ``red_light``: 1 if the ego ever entered a traffic-light controlled connection (crossed its
+  stop line) while its light was red (the env decides, `SafetyFrame.ran_red_light`);
+  ``red_light_violations`` counts them.
 - ``forecast``: minADE_K / minFDE_K / MR (`simbench.metrics.forecast`) of the forecasts issued
   at each step, scored F steps later against the positions the agents really reached; agents
   that left the simulation before then are not scored.
@@ -168,11 +171,19 @@ class RoadContext:
     """Ground-truth road geometry for scoring: the drivable area (prepared for fast point
     queries) and a nearest-lane index over centerline pieces (a KD-tree of piece midpoints)."""
 
-    def __init__(self, road_map: RoadMap, offroad_tolerance: float = OFFROAD_TOLERANCE_M) -> None:
+    def __init__(
+        self,
+        road_map: RoadMap,
+        offroad_tolerance: float = OFFROAD_TOLERANCE_M,
+        turnarounds: frozenset[tuple[str, str]] = frozenset(),
+    ) -> None:
+        """turnarounds: (lane id, successor id) links that are U-turns; a lane whose every
+        successor is one is a dead end (the ego cannot make the turn)."""
         lanes = road_map.lane_graph.lanes
         if not lanes:
             raise ConfigError("the road map has no lanes; closed-loop scoring needs a lane graph")
         self.road_map = road_map
+        self.lane_ids = [ln.id for ln in lanes]
         self.area = road_map.drivable_area
         self._area_tol = self.area.buffer(offroad_tolerance)
         shapely.prepare(self.area)
@@ -202,7 +213,9 @@ class RoadContext:
         self._tree = cKDTree(0.5 * (self._a + self._b))
         self._lane_len = np.array([ln.length for ln in lanes])
         self._limit = np.array([ln.speed_limit for ln in lanes])
-        self._dead_end = np.array([not ln.successors for ln in lanes])
+        self._dead_end = np.array(
+            [all((ln.id, s) in turnarounds for s in ln.successors) for ln in lanes]
+        )
 
     def match(self, xy: np.ndarray, heading: float) -> LaneMatch:
         """The lane minimising distance + 2 m/rad · |heading error| among the pieces near `xy`
@@ -264,7 +277,8 @@ class SafetyFrame:
     time: seconds since the episode started. ego_box (5,); ego_velocity (2,) m/s;
     ego_speed m/s; agent_ids (A,) int64 (stable within an episode); agent_boxes (A, 5);
     agent_velocity (A, 2) m/s; lane: the ego's `LaneMatch`; forecast: the forecasts issued
-    at this step, if any.
+    at this step, if any; ran_red_light: the ego entered a traffic-light controlled
+    connection on red at this step.
     """
 
     time: float
@@ -276,6 +290,7 @@ class SafetyFrame:
     agent_velocity: np.ndarray
     lane: LaneMatch
     forecast: ForecastRecord | None = None
+    ran_red_light: bool = False
 
 
 class SafetyMetric(ABC):
@@ -488,6 +503,22 @@ class TrafficNearby(SafetyMetric):
     def summary(self) -> dict[str, float]:
         mean = self._count / self._steps if self._steps else 0.0
         return {"agents_in_patch_mean": mean, "alone_max_s": self._longest * self.dt}
+
+
+@SAFETY_METRICS.register("red_light")
+class RedLight(SafetyMetric):
+    name = "red_light"
+
+    def reset(self, road: RoadContext, dt: float) -> None:
+        super().reset(road, dt)
+        self._count = 0
+
+    def update(self, frame: SafetyFrame) -> dict[str, float]:
+        self._count += frame.ran_red_light
+        return {"ran_red_light": float(frame.ran_red_light)}
+
+    def summary(self) -> dict[str, float]:
+        return {"red_light": float(self._count > 0), "red_light_violations": float(self._count)}
 
 
 @SAFETY_METRICS.register("forecast")

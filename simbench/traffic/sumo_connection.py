@@ -49,13 +49,14 @@ def check_interface(key: str, value: str) -> None:
 class SumoConnection:
     """A started SUMO simulation: the libsumo/traci domains plus `step`, `close`, `alive`.
 
-    Attributes mirror libsumo's module: ``vehicle``, ``lane``, ``route``, ``simulation``, the
-    ``VAR_*`` constants, and ``errors`` (the exception types a SUMO call may raise)."""
+    Attributes mirror libsumo's module: ``vehicle``, ``lane``, ``route``, ``simulation``,
+    ``trafficlight``, the ``VAR_*`` and ``TL_*`` constants, and ``errors`` (the exception
+    types a SUMO call may raise)."""
 
     interface: str
 
-    def __getattr__(self, name: str) -> Any:  # VAR_* constants
-        if name.startswith("VAR_"):
+    def __getattr__(self, name: str) -> Any:  # VAR_* and TL_* constants
+        if name.startswith(("VAR_", "TL_")):
             return getattr(self._constants, name)
         raise AttributeError(name)
 
@@ -85,7 +86,7 @@ class LibsumoConnection(SumoConnection):
         except self.errors as exc:
             raise SumoStartError(str(exc)) from None
         self.vehicle, self.lane, self.route = ls.vehicle, ls.lane, ls.route
-        self.simulation = ls.simulation
+        self.simulation, self.trafficlight = ls.simulation, ls.trafficlight
 
     def step(self) -> None:
         self._ls.simulationStep()
@@ -123,7 +124,7 @@ class TraciConnection(SumoConnection):
         self._process = self._conn._process
         self._conn._socket.settimeout(TRACI_TIMEOUT_S)  # traci sets none
         self.vehicle, self.lane, self.route = self._conn.vehicle, self._conn.lane, self._conn.route
-        self.simulation = self._conn.simulation
+        self.simulation, self.trafficlight = self._conn.simulation, self._conn.trafficlight
 
     @property
     def pid(self) -> int | None:
