@@ -4,22 +4,9 @@ The design and the statistics are `simbench.bench.structure` (the bench runs the
 at its preset's size, stage ``eval/structure``); this script runs any size, one cell at a
 time, cached in ``--out``.
 
-In every cell of a grid over the along-line noise length scale ℓ and an amplitude factor a
-(every noise standard deviation of the scenario — white, along-line, rigid — times a), the
-env's map is the corruptor's observation, the same means in every variant, with
-
-- ``lrpd``: its exact Σ_true as low rank plus diagonal (``observation-lrpd``),
-- ``iid``:  diag(Σ_true) (``observation-iid``),
-- ``none``: no uncertainty (``observation-det``) — the uncertainty-blind control: the planner
-  reads the map's uncertainty only through the observation's covariance, so on these maps it
-  is exactly an uncertainty-blind planner on the same means;
-
-same episodes (road, traffic, noise, planner seeds; `simbench.env.rollout`), constant-velocity
-forecasts (which ignore the map), the built-in planner. Per cell: the paired differences
-lrpd − iid and iid − none of collision, off-road and score with 95 % bootstrap intervals, and
-the n at which the interval's half-width would reach `--half-width` (0.03): n = (1.96·sd /
-h)², from the per-episode differences' standard deviation; a heat map "where structure
-matters" of Δscore(lrpd − iid) with n per cell when matplotlib is there.
+Per cell (ℓ × amplitude, per scenario): the observation with Σ_true, with diag Σ_true and
+without uncertainty on the same episodes, their rates and the paired differences with 95 %
+intervals and the n a ±`--half-width` interval needs; a heat map of Δscore(lrpd − iid).
 
 The full grid (ℓ ∈ {0, 2, 5, 10, 30} m × a ∈ {1, 2, 4} on correlated and harsh) needs many
 episodes per cell; ``--episodes`` sizes it to the time there is. Prints one JSON object and
@@ -27,7 +14,7 @@ writes it with the figure to ``--out``.
 
     python benchmarks/structure_grid.py --out DIR [--scenarios correlated,harsh]
         [--length-scales 0,2,5,10,30] [--amplitudes 1,2,4] [--episodes 50] [--episode-s 20]
-        [--workers 1] [--seed 0]
+        [--workers 1] [--seed 0] [--half-width 0.03] [--map-update-s 0.5]
 """
 
 from __future__ import annotations
