@@ -297,15 +297,19 @@ def heatmap(cells: list[dict[str, Any]], path: Path) -> bool:
         grid = np.full((len(amps), len(ells)), np.nan)
         for c in mine:
             d = c["paired"]["lrpd-iid"]["score"]
-            i, j = amps.index(c["amplitude"]), ells.index(c["length_scale"])
-            grid[i, j] = d["mean"]
+            grid[amps.index(c["amplitude"]), ells.index(c["length_scale"])] = d["mean"]
+        lim = max(float(np.nanmax(np.abs(grid))) if np.isfinite(grid).any() else 0.0, 1e-3)
+        for c in mine:
+            d = c["paired"]["lrpd-iid"]["score"]
             lo, hi = d["ci95"]
             label = (
                 f"{d['mean']:+.3f}\n[{lo:+.3f}, {hi:+.3f}]\n"
                 f"n={d['n']} (need {d['n_for_half_width']})"
             )
-            ax.text(j, i, label, ha="center", va="center", fontsize=6)
-        lim = max(float(np.nanmax(np.abs(grid))) if np.isfinite(grid).any() else 0.0, 1e-3)
+            dark = abs(d["mean"]) > 0.6 * lim  # white text on the saturated cells
+            i, j = amps.index(c["amplitude"]), ells.index(c["length_scale"])
+            ax.text(j, i, label, ha="center", va="center", fontsize=6,
+                    color="white" if dark else "black")  # fmt: skip
         im = ax.imshow(grid, cmap="RdBu", vmin=-lim, vmax=lim, origin="lower", aspect="auto")
         ax.set_xticks(range(len(ells)), [f"{e:g}" for e in ells])
         ax.set_yticks(range(len(amps)), [f"×{a:g}" for a in amps])
