@@ -33,9 +33,10 @@ def test_paired_difference_a_constant_shift_is_exact() -> None:
     d = paired(rows, "lrpd", "iid", np.random.default_rng(0), 0.03)["score"]
     assert d["mean"] == pytest.approx(0.1) and d["n"] == 12
     assert d["ci95"][0] == pytest.approx(0.1) and d["ci95"][1] == pytest.approx(0.1)
-    assert d["n_for_half_width"] == 12  # every pair differs by the same: the CI is a point
+    # every pair differs by the same: no spread to size an n by
+    assert d["n_for_half_width"] is None
     tie = paired(rows, "iid", "none", np.random.default_rng(0), 0.03)["collision"]
-    assert tie["mean"] == 0.0 and tie["n_for_half_width"] == 12
+    assert tie["mean"] == 0.0 and tie["n_for_half_width"] is None
 
 
 def test_paired_n_needed_follows_the_normal_formula_and_the_ci_covers() -> None:

@@ -100,7 +100,7 @@ def cell_noise(scenario: str, length_scale: float, amplitude: float) -> dict[str
 
 def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -> dict[str, Any]:
     """Paired a − b per metric over the episodes where both ran: mean, 95 % CI, n, sd and the
-    n for a CI half-width of `half_width` (n itself when every pair tied)."""
+    n for a CI half-width of `half_width` (None when every pair tied: no spread to go by)."""
     from simbench.env.rollout import bootstrap_ci
 
     by = {
@@ -119,8 +119,9 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -
         )
         lo, hi = bootstrap_ci(d, rng)
         sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
-        need = int(np.ceil((1.96 * sd / half_width) ** 2)) if np.isfinite(sd) else None
-        need = len(d) if sd == 0.0 else need
+        # every pair tied (sd = 0, e.g. no off-road in either variant): no estimate of the
+        # spread, so no n either — 0 of n events still allows a rate up to ≈ 3/n
+        need = int(np.ceil((1.96 * sd / half_width) ** 2)) if np.isfinite(sd) and sd > 0 else None
         out[m] = {
             "mean": float(d.mean()) if len(d) else float("nan"),
             "ci95": [lo, hi],
@@ -270,8 +271,8 @@ def markdown(block: dict[str, Any], fmt, ci) -> list[str]:
         lines.append(
             f"| {c['scenario']} | {c['length_scale']:g} | ×{c['amplitude']:g} | {c['episodes']} "
             f"| {off} | {score} | {delta('lrpd-iid', 'offroad')} | {delta('lrpd-iid', 'score')} "
-            f"| {delta('iid-none', 'score')} | {need['offroad']['n_for_half_width']}, "
-            f"{need['score']['n_for_half_width']} |"
+            f"| {delta('iid-none', 'score')} | {need['offroad']['n_for_half_width'] or '—'}, "
+            f"{need['score']['n_for_half_width'] or '—'} |"
         )
     return lines
 
@@ -304,7 +305,7 @@ def heatmap(cells: list[dict[str, Any]], path: Path) -> bool:
             lo, hi = d["ci95"]
             label = (
                 f"{d['mean']:+.3f}\n[{lo:+.3f}, {hi:+.3f}]\n"
-                f"n={d['n']} (need {d['n_for_half_width']})"
+                f"n={d['n']} (need {d['n_for_half_width'] or '—'})"
             )
             dark = abs(d["mean"]) > 0.6 * lim  # white text on the saturated cells
             i, j = amps.index(c["amplitude"]), ells.index(c["length_scale"])
