@@ -2,8 +2,9 @@
 
 Procedural and SUMO roads take a netconvert run (about a second); a paired comparison runs
 every variant of an episode on the same road, and tests reuse one road across many resets.
-Builds are keyed by (source name, resolved params, seed): a road depends on nothing else, so a
-cached build is exactly what a fresh one would be. Their files live in one temporary
+Builds are keyed by (source name, resolved params, the sha256 of every file the source reads,
+seed): a road depends on nothing else, so a cached build is exactly what a fresh one would
+be, and a network file edited between two resets is read again. Their files live in one temporary
 directory per process, removed at exit; the least recently used build beyond `CAPACITY` is
 dropped with its files (a running SUMO has already read its network).
 """
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from simbench.config import to_dict
+from simbench.data.shard import file_sha256
 from simbench.roads.source import RoadBuild, RoadSource
 
 CAPACITY = 4
@@ -38,7 +40,8 @@ def _workdir() -> Path:
 
 def cached_build(source: RoadSource, seed: int) -> RoadBuild:
     """`source.build(workdir, default_rng(seed))`, memoised per process."""
-    key = json.dumps([source.name, to_dict(source.config), int(seed)], sort_keys=True)
+    files = {k: file_sha256(v) for k, v in sorted(source.input_files().items())}
+    key = json.dumps([source.name, to_dict(source.config), files, int(seed)], sort_keys=True)
     hit = _builds.get(key)
     if hit is not None:
         _builds.move_to_end(key)
