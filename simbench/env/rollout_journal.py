@@ -31,22 +31,41 @@ def _line(obj: Any) -> bytes:
     return (json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str) + "\n").encode()
 
 
+def input_digests(spec: Any) -> dict[str, str]:
+    """sha256 of every file a variant's road reads (a SUMO .net.xml): {path: digest}. A
+    rollout resumed after the network file changed must not mix two networks."""
+    from simbench.data.shard import file_sha256
+    from simbench.roads.source import make_road_source
+    from simbench.scenario import load_scenario
+
+    out = {}
+    for _, changes in spec.variants:
+        cfg = {**spec.env_config, **changes}
+        scenario = load_scenario(cfg.get("scenario", "correlated"))
+        if cfg.get("road_source"):
+            source = make_road_source(cfg["road_source"], cfg.get("road_params") or {})
+        else:
+            source = make_road_source(scenario.road.source, scenario.road.params)
+        for path in source.input_files().values():
+            out[str(Path(path).resolve())] = file_sha256(path)
+    return out
+
+
 def rollout_fingerprint(spec: Any) -> dict[str, Any]:
-    """What makes episode i of two runs the same (a `RolloutSpec`, less its episode count)."""
-    return json.loads(
-        json.dumps(
-            {
-                "simbench_version": __version__,
-                "env_id": spec.env_id,
-                "env_config": spec.env_config,
-                "variants": [list(v) for v in spec.variants],
-                "planner": spec.planner,
-                "seed": spec.seed,
-            },
-            sort_keys=True,
-            default=str,
-        )
-    )
+    """What makes episode i of two runs the same (a `RolloutSpec`, less its episode count,
+    plus the digests of the network files it reads)."""
+    fingerprint = {
+        "simbench_version": __version__,
+        "env_id": spec.env_id,
+        "env_config": spec.env_config,
+        "variants": [list(v) for v in spec.variants],
+        "planner": spec.planner,
+        "seed": spec.seed,
+    }
+    inputs = input_digests(spec)
+    if inputs:  # built-in roads read no file: their journals keep their fingerprint
+        fingerprint["inputs"] = inputs
+    return json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
 
 
 class RolloutJournal:
