@@ -6,10 +6,11 @@ Each call:
 
 1. **Reference path** from the estimated map: the centerline whose projection of the ego is
    nearest and best aligned, chained with centerlines that continue from its end (cost =
-   distance + 3 m/rad · |heading error| + 0.5 · distance of the chain from the navigation
-   waypoint ``obs["route"]``, which picks the branch at junctions; lines are treated as
-   undirected, since a mapper's polylines have no reliable direction), extended straight
-   beyond the patch. Without a
+   distance + 3 m/rad · |heading error|, and, where a waypoint is given to
+   `reference_path`, + 0.5 · the chain's distance from it; `act` does not pass the
+   navigation waypoint ``obs["route"]`` yet, so at junctions the branch is chosen by geometry
+   (docs/closed_loop.md, known limits); lines are treated as undirected, since a mapper's
+   polylines have no reliable direction), extended straight beyond the patch. Without a
    centerline: the nearest aligned divider or boundary, shifted by `lane_half_width` to the
    lane's centre (right-hand traffic: a line on the right is shifted left); without any line:
    straight ahead.
