@@ -224,10 +224,10 @@ PRESETS: dict[str, Preset] = {
         predictor_model=_SMALL_PREDICTOR,
         predictor_train={"epochs": 10, "warmup_steps": 30},
         map_train_scenes=24,
-        # 20 cells × 10 paired episodes: ≈ 20 min on 2 cores (docs/closed_loop.md's 14 cells
-        # took 2,723 s of wall time on one shared core); a = 2 would add half of that again.
+        # the full grid, 30 cells × 10 paired episodes: 25–90 s per cell on a quiet 2-core
+        # machine (docs/closed_loop.md), ≈ 15–25 min
         structure=GridSpec(
-            ("correlated", "harsh"), (0.0, 2.0, 5.0, 10.0, 30.0), (1.0, 4.0), 10, 10.0
+            ("correlated", "harsh"), (0.0, 2.0, 5.0, 10.0, 30.0), (1.0, 2.0, 4.0), 10, 10.0
         ),
         note=_SMALL_NOTE,
         threads=1,
