@@ -201,6 +201,7 @@ def _report() -> dict:
                     "paired": {},
                 }
             ],
+            "pooled": {},
             "half_width": 0.03,
             "episode_s": 1.5,
         },

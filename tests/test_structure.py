@@ -13,6 +13,7 @@ from simbench.bench.structure import (
     cell_noise,
     markdown,
     paired,
+    pooled,
     rates,
     report_block,
 )
@@ -92,6 +93,24 @@ def test_report_block_and_table_of_one_cell() -> None:
     assert block["cells"][0]["paired"]["lrpd-iid"]["score"]["mean"] == pytest.approx(0.1)
     table = "\n".join(markdown(block, _f, _ci))
     assert "| correlated | 10 | ×4 | 6 |" in table and "+0.100 [+0.100, +0.100]" in table
+    assert block["pooled"]["lrpd-iid"]["score"]["cells"] == 1 and "Pooled over the cells" in table
+
+
+def test_pooled_is_the_stratified_mean_with_the_within_cell_spread() -> None:
+    rng = np.random.default_rng(3)
+    cells = []
+    for shift in (0.1, 0.3):
+        base = rng.uniform(0.4, 0.9, 50)
+        rows = _rows(base + shift + rng.normal(0.0, 0.05, 50), base, base)
+        contrasts = (("lrpd", "iid"), ("iid", "none"), ("lrpd", "none"))
+        cells.append({"paired": {f"{a}-{b}": paired(rows, a, b, rng, 0.03) for a, b in contrasts}})
+    p = pooled(cells)["lrpd-iid"]["score"]
+    d = [c["paired"]["lrpd-iid"]["score"] for c in cells]
+    assert p["mean"] == pytest.approx((d[0]["mean"] + d[1]["mean"]) / 2)
+    assert p["mean"] == pytest.approx(0.2, abs=0.02) and p["cells"] == 2 and p["n"] == 100
+    se = math.sqrt(d[0]["sd"] ** 2 / 50 + d[1]["sd"] ** 2 / 50) / 2
+    assert p["ci95"][1] - p["ci95"][0] == pytest.approx(2 * 1.96 * se)
+    assert pooled(cells)["iid-none"]["score"]["mean"] == 0.0
 
 
 @pytest.mark.parametrize(

@@ -18,6 +18,7 @@
                                 "rates": {variant: {metric: {"mean", "ci95", "n"}}},
                                 "paired": {"lrpd-iid" | "iid-none" | "lrpd-none":
                                            {metric: {"mean", "ci95", "n", "n_for_half_width"}}}}],
+                     "pooled": {contrast: {metric: {"mean", "ci95", "n", "cells"}}},
                      "half_width", "episode_s"}   (Table IV, `simbench.bench.structure`)
      "preset": str, "seed": int}
 
@@ -248,7 +249,7 @@ def validate_report(report: dict[str, Any]) -> None:
         need(isinstance(row["episodes"], int) and row["episodes"] > 0, f"closed_loop.{v}.episodes")
     need(isinstance(report["sweep"], list) and report["sweep"], "sweep must be a non-empty list")
     grid = report["structure"]
-    need(sorted(grid) == ["cells", "episode_s", "half_width"], "structure keys")
+    need(sorted(grid) == ["cells", "episode_s", "half_width", "pooled"], "structure keys")
     need(isinstance(grid["cells"], list) and grid["cells"], "structure.cells must be non-empty")
     for c in grid["cells"]:
         need(sorted(c["rates"]) == sorted(structure.VARIANTS), "structure cell variants")

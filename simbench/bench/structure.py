@@ -146,6 +146,30 @@ def rates(rows: list[dict[str, Any]], variant: str, rng) -> dict[str, Any]:
     return out
 
 
+def pooled(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """Every contrast and metric pooled over `cells` as strata: the equal-weight mean of the
+    cells' paired mean differences, with a normal 95 % interval from the within-cell spreads
+    (SE = √Σ sdᵢ²/nᵢ / k). More power than any one cell; it answers "on average over this
+    grid", not "in this cell"."""
+    out: dict[str, Any] = {}
+    for a, b in CONTRASTS:
+        key = f"{a}-{b}"
+        out[key] = {}
+        for m in METRICS:
+            stats = [c["paired"][key][m] for c in cells if c["paired"][key][m]["n"] > 1]
+            if not stats:
+                continue
+            mean = float(np.mean([d["mean"] for d in stats]))
+            se = float(np.sqrt(sum(d["sd"] ** 2 / d["n"] for d in stats))) / len(stats)
+            out[key][m] = {
+                "mean": mean,
+                "ci95": [mean - 1.96 * se, mean + 1.96 * se],
+                "cells": len(stats),
+                "n": int(sum(d["n"] for d in stats)),
+            }
+    return out
+
+
 def run_cell(
     grid: GridSpec,
     scenario: str,
@@ -195,7 +219,8 @@ def run_grid(
     env=None,
     log=None,
 ) -> dict[str, Any]:
-    """Every cell of `grid`: {"cells": [...], "half_width", "episode_s", "episodes", "seed"};
+    """Every cell of `grid`: {"cells": [...], "pooled" (`pooled`), "half_width",
+    "episode_s", "episodes", "seed"};
     `env(scenario)`: the extra env config of a scenario's cells (None: none)."""
     cells = []
     for scenario, ell, amp in grid.cells:
@@ -205,6 +230,7 @@ def run_grid(
             log(f"structure grid: {scenario} ℓ = {ell:g} m × {amp:g}: {cells[-1]['wall_s']} s")
     return {
         "cells": cells,
+        "pooled": pooled(cells),
         "half_width": grid.half_width,
         "episode_s": grid.episode_s,
         "episodes": grid.episodes,
@@ -232,8 +258,13 @@ def report_block(result: dict[str, Any], number) -> dict[str, Any]:
         }
         for c in result["cells"]
     ]
+    pool = {
+        k: {m: {**stat(d), "cells": d["cells"]} for m, d in v.items()}
+        for k, v in pooled(result["cells"]).items()
+    }
     return {
         "cells": cells,
+        "pooled": pool,
         "half_width": number(result["half_width"]),
         "episode_s": number(result["episode_s"]),
     }
@@ -274,6 +305,22 @@ def markdown(block: dict[str, Any], fmt, ci) -> list[str]:
             f"| {delta('iid-none', 'score')} | {need['offroad']['n_for_half_width'] or '—'}, "
             f"{need['score']['n_for_half_width'] or '—'} |"
         )
+    pool = block["pooled"]
+    lines += [
+        "",
+        "Pooled over the cells as strata (equal-weight mean of the cells' paired differences, "
+        'normal 95 % interval from the within-cell spreads; "on average over this grid"):',
+        "",
+        "| contrast | Δ collision | Δ off-road | Δ score | paired episodes |",
+        "|---|---|---|---|---|",
+    ]
+    for key, row in pool.items():
+
+        def cell(m: str, row=row) -> str:
+            return ci(row[m]["mean"], row[m]["ci95"], signed=True) if m in row else "—"
+
+        n = row["score"]["n"] if "score" in row else 0
+        lines.append(f"| {key} | {cell('collision')} | {cell('offroad')} | {cell('score')} | {n} |")
     return lines
 
 
@@ -337,6 +384,7 @@ __all__ = [
     "heatmap",
     "markdown",
     "paired",
+    "pooled",
     "rates",
     "report_block",
     "run_cell",
