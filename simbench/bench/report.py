@@ -54,7 +54,8 @@ from simbench.errors import DataError
 from simbench.io import atomic_write_bytes, atomic_write_json
 
 # 2: Table II has the no-map row; 3: proper scores and the observation rows; 4: Table II(a)
-REPORT_VERSION = 4
+# and Table IV; 5: Table IV pooled over its cells
+REPORT_VERSION = 5
 EVALS = ("mapping", "prediction", "map_matters", "closed_loop", "sweep", "structure")
 MAPPING_KEYS = (
     "mAP",
