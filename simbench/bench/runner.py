@@ -161,18 +161,7 @@ class BenchPlan:
                 self.references[name] = ref
         main_models = [n for n in self.recipes if n not in mm.model_names()]
         if any(name not in self.references for name in main_models):
-            self._add(
-                Stage(
-                    name="data/train",
-                    output="data/train",
-                    spec=train_data,
-                    deps=(),
-                    run=lambda work: st.generate(
-                        train_scenario, work, p.workers, self.progress, self.executor
-                    ),
-                    resumable=True,
-                )
-            )
+            self.add_dataset_stage("train", train_scenario)
         for head in HEADS:
             self._model_stage(f"mapper-{head}", f"mapper/{head}", self._train_mapper(head))
         if any(f"predictor-{v}" not in self.references for v in PREDICTION_VARIANTS if v != "gt"):
