@@ -107,7 +107,8 @@ def plan_map_matters(plan: BenchPlan) -> None:
             Stage(
                 name=f"predictor/map-{variant}",
                 output=f"models/{name}",
-                spec={k: v for k, v in recipe.items() if k not in ("train_data", "maps")},
+                # the maps are a built-in source name here, part of what is trained
+                spec={k: v for k, v in recipe.items() if k != "train_data"},
                 deps=("data/map-train",),
                 run=train,
                 resumable=True,
