@@ -28,7 +28,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from simbench.bench.structure import GridSpec, heatmap, run_cell  # noqa: E402
+from simbench.bench.structure import GridSpec, heatmap, pooled, run_cell  # noqa: E402
 
 
 def main() -> None:
@@ -69,6 +69,7 @@ def main() -> None:
     figure = heatmap(cells, out / "structure_grid.png")
     report = {
         "cells": cells,
+        "pooled": pooled(cells),
         "half_width": args.half_width,
         "episode_s": args.episode_s,
         "seed": args.seed,

@@ -219,8 +219,8 @@ def run_grid(
     env=None,
     log=None,
 ) -> dict[str, Any]:
-    """Every cell of `grid`: {"cells": [...], "pooled" (`pooled`), "half_width",
-    "episode_s", "episodes", "seed"};
+    """Every cell of `grid`: {"cells": [...], "half_width", "episode_s", "episodes", "seed"}
+    (the pooled contrasts are derived from the cells, `pooled`);
     `env(scenario)`: the extra env config of a scenario's cells (None: none)."""
     cells = []
     for scenario, ell, amp in grid.cells:
@@ -230,7 +230,6 @@ def run_grid(
             log(f"structure grid: {scenario} ℓ = {ell:g} m × {amp:g}: {cells[-1]['wall_s']} s")
     return {
         "cells": cells,
-        "pooled": pooled(cells),
         "half_width": grid.half_width,
         "episode_s": grid.episode_s,
         "episodes": grid.episodes,
