@@ -15,8 +15,10 @@ from simbench.metrics.safety import (
     box_corners,
     boxes_overlap,
     composite_score,
+    overlapping,
     time_to_collision,
 )
+from simbench.metrics.safety import _gather as gather_positions
 from simbench.roads.types import Lane, LaneGraph, MapClass, MapElement, RoadMap
 
 
@@ -56,6 +58,52 @@ def test_time_to_collision_constant_velocity():
     ttc = time_to_collision(ego, np.array([5.0, 0.0]), boxes, np.array([[-5.0, 0.0], [-5.0, 0]]))
     assert ttc[0] == pytest.approx(1.7, abs=0.101)  # first 0.1 s sample with overlap
     assert ttc[1] == 3.0  # parallel lane: never within the horizon
+
+
+def test_pruned_collision_and_ttc_agree_with_testing_every_box():
+    """The circle prefilters skip only boxes that cannot overlap: on random traffic the
+    pruned tests equal the separating-axis test of every box at every τ."""
+    rng = np.random.default_rng(3)
+    ego = np.array([0.0, 0.0, 0.3, 4.6, 1.9])
+    overlaps = ttc_hits = 0
+    for _ in range(20):
+        n = 40
+        boxes = np.column_stack(
+            [
+                rng.uniform(-15, 15, (n, 2)),
+                rng.uniform(-np.pi, np.pi, n),
+                rng.uniform(3.5, 12.0, n),
+                rng.uniform(1.6, 2.6, n),
+            ]
+        )
+        vel = rng.normal(0.0, 6.0, (n, 2))
+        ego_vel = rng.normal(0.0, 6.0, 2)
+        np.testing.assert_array_equal(overlapping(ego, boxes), boxes_overlap(ego, boxes))
+        tau = np.arange(1, 31) * 0.1
+        e = np.tile(ego, (30, 1))
+        e[:, :2] += tau[:, None] * ego_vel
+        o = np.tile(boxes, (30, 1, 1))
+        o[..., :2] += tau[:, None, None] * vel
+        hit = boxes_overlap(e[:, None], o)
+        brute = np.where(hit.any(0), tau[hit.argmax(0)], 3.0)
+        np.testing.assert_array_equal(time_to_collision(ego, ego_vel, boxes, vel), brute)
+        overlaps += int(hit[0].sum())
+        ttc_hits += int((brute < 3.0).sum())
+    assert overlaps > 0 and 0 < ttc_hits < 20 * n  # both outcomes occur
+
+
+def test_gather_reads_each_agent_in_each_frame():
+    frames = [
+        (np.array([0, 3, 7]), np.array([[0.0, 0], [3, 0], [7, 0]])),
+        (np.array([], np.int64), np.zeros((0, 2))),
+        (np.array([3, 9]), np.array([[3.0, 1], [9, 1]])),
+    ]
+    target, valid = gather_positions(frames, np.array([3, 7, 9, 12]))
+    np.testing.assert_array_equal(
+        valid, [[True, False, True], [True, False, False], [False, False, True], [False] * 3]
+    )
+    np.testing.assert_array_equal(target[0], [[3, 0], [0, 0], [3, 1]])
+    np.testing.assert_array_equal(target[2, 2], [9, 1])
 
 
 def test_road_context_match_and_offroad():

@@ -227,12 +227,3 @@ def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.n
     t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
     return np.linalg.norm(p - a - t[..., None] * d, axis=-1)
 
-
-def point_segment_distance_sq(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Squared distance from points p to segments [a, b], m² (broadcast; last dim 2): the
-    planner's hot loop compares it with a squared threshold, so no square root is taken."""
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    px, py = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]
-    t = np.clip((px * dx + py * dy) / np.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
-    ex, ey = px - t * dx, py - t * dy
-    return ex * ex + ey * ey

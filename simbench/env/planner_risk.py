@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from simbench.env.planner_path import point_segment_distance_sq
 from simbench.roads.types import MapClass
 
 
@@ -93,15 +92,25 @@ def collision_risk(
         _cover_radius(size[:, None, 0], size[:, None, 1]),
         0.5 * np.hypot(size[:, None, 0], size[:, None, 1]),
     )
-    # Gaps between all disc pairs: (C, A, K, T, 3, 3).
-    # The square root after the min over the 3 × 3 pairs, per axis: no (…, 2) temporaries.
-    dx = ego[:, None, None, :, :, None, 0] - other[None, :, :, :, None, :, 0]
-    dy = ego[:, None, None, :, :, None, 1] - other[None, :, :, :, None, :, 1]
-    dist = np.sqrt((dx * dx + dy * dy).min(axis=(-1, -2)))  # (C, A, K, T)
+    # The closest of the 3 × 3 disc pairs, per (candidate, agent mode, time): a running
+    # minimum over the nine pairs on coordinate arrays (C, P, T) — no (…, 3, 3, 2) temporaries,
+    # whose tiny trailing axes numpy reduces slowly — and the square root after the min.
+    ex, ey = (np.ascontiguousarray(np.moveaxis(ego[..., i], -1, 0)) for i in (0, 1))  # (3, C, T)
+    ox, oy = (np.ascontiguousarray(np.moveaxis(other[:, 0, ..., i], -1, 0)) for i in (0, 1))
+    d2 = None
+    for i in range(3):
+        for j in range(3):
+            dx = ex[i][:, None] - ox[j][None]  # (C, P, T)
+            dy = ey[i][:, None] - oy[j][None]
+            v = dx * dx + dy * dy
+            d2 = v if d2 is None else np.minimum(d2, v, out=d2)
+    dist = np.sqrt(d2)[:, :, None]  # (C, A, K, T) with the (agent, mode) pairs on A, K = 1
     gap = dist - _cover_radius(length, width) - radius[None, :, :, None] - margin
-    centre = paths[:, None, None] - loc[None]  # (C, A, K, T, 2)
-    u = centre / np.maximum(_norm(centre), 1e-6)[..., None]
-    b = np.sqrt(((u * scale[None]) ** 2).sum(-1)) + 1e-3
+    cx = paths[:, None, None, :, 0] - loc[None, ..., 0]  # (C, A, K, T)
+    cy = paths[:, None, None, :, 1] - loc[None, ..., 1]
+    n = np.maximum(np.sqrt(cx * cx + cy * cy), 1e-6)
+    bx, by = cx / n * scale[None, ..., 0], cy / n * scale[None, ..., 1]
+    b = np.sqrt(bx * bx + by * by) + 1e-3
     # Overlapping discs: 1 plus the depth (m), so that driving deeper into a car that the
     # (conservative) discs already touch still costs more than standing.
     p = np.where(gap <= 0.0, 1.0 - gap, np.exp(-np.maximum(gap, 0.0) / b))
@@ -146,73 +155,84 @@ def departure_risk(
     keep = classes == MapClass.BOUNDARY
     if not keep.any():
         return np.zeros(c)
+    rows = np.flatnonzero(mask)[keep]
     mean = points[keep]  # (B, N, 2)
-    cov = np.asarray(obs["map_point_cov"], np.float64)[mask][keep]  # (B, N, 2, 2)
-    lowrank = np.asarray(obs["map_lowrank"], np.float64)[mask][keep]  # (B, N, 2, R)
+    cov = np.asarray(obs["map_point_cov"])[rows].astype(np.float64)  # (B, N, 2, 2)
+    lowrank = np.asarray(obs["map_lowrank"])[rows].astype(np.float64)  # (B, N, 2, R)
     var = np.stack([cov[..., 0, 0], cov[..., 1, 1]], -1)
     diag = np.maximum(var - (lowrank**2).sum(-1), 0.0)  # D per coordinate (B, N, 2)
     std = np.sqrt(np.maximum(var, 0.0))
     # Every other 0.1 s step: the three covering discs span 5.7 m along the path, more than
     # the ego moves in 0.2 s, so no crossing of a boundary falls between two samples.
     sub = paths[:, 1::2]
+    steps = sub.shape[1]
     ego = _discs(sub, _directions(sub), np.full(sub.shape[:2], length)).reshape(-1, 2)
+    per_cell = len(ego) // (c * steps)  # discs per (candidate, step)
     threshold = float(_cover_radius(length, width)) + margin
     # Prune (ego disc, segment) pairs out of reach even 4 sigma away from the mean map: only
     # the pairs left are measured in every sample (a few per disc instead of every segment).
     a, b = mean[:, :-1].reshape(-1, 2), mean[:, 1:].reshape(-1, 2)  # (G, 2) every segment
     seg_sigma = np.maximum(std[:, :-1].max(-1), std[:, 1:].max(-1)).reshape(-1)  # (G,)
-    reach = threshold + 4.0 * seg_sigma + 0.5
-    steps = sub.shape[1]
-    pi, gi, d_pair = _near_pairs(ego.reshape(c, steps, -1, 2), a, b, reach)
+    pi, gi, d_pair = _near_pairs(ego, a, b, threshold + 4.0 * seg_sigma + 0.5)
     if len(pi) == 0:
         return np.zeros(c)
+    limit = np.float32(threshold * threshold)
     if not std.any():  # a deterministic map: one "sample", the mean
-        near = d_pair[None] < threshold * threshold  # (1, M)
+        near = d_pair[:, None] < limit  # (M, 1)
     else:
-        el, seg = np.divmod(gi, mean.shape[1] - 1)
         rank = lowrank.shape[-1]
         z1 = rng.standard_normal((samples, *mean.shape))
         z2 = rng.standard_normal((samples, len(mean), rank))
         x = mean + np.sqrt(diag) * z1 + np.einsum("bnkr,sbr->sbnk", lowrank, z2)  # (S, B, N, 2)
-        sa, sb = x[:, el, seg], x[:, el, seg + 1]  # (S, M, 2)
-        near = point_segment_distance_sq(ego[pi][None], sa, sb) < threshold * threshold
-    s_idx, m_idx = np.nonzero(near)
-    hit_disc = np.zeros((len(near), len(ego)), bool)  # (S, P)
-    hit_disc[s_idx, pi[m_idx]] = True
-    hit = hit_disc.reshape(len(near), c, steps, -1).any(-1)  # (S, C, T')
+        # Each segment's sampled ends [ax, ay, bx, by] × samples, (G, 4, S), gathered per
+        # pair in one take; float32 (metres within 100 m of the ego: 1e-5 m resolution).
+        ends = np.concatenate([x[:, :, :-1], x[:, :, 1:]], -1).reshape(samples, -1, 4)
+        seg = np.ascontiguousarray(ends.transpose(1, 2, 0), dtype=np.float32)[gi]  # (M, 4, S)
+        p = ego[pi].astype(np.float32)
+        d2 = _segment_distance_sq(p[:, :1], p[:, 1:], seg[:, 0], seg[:, 1], seg[:, 2], seg[:, 3])
+        near = d2 < limit  # (M, S)
+    # Whether any pair of a (candidate, step) cell touches: the pairs come sorted by disc, so
+    # by cell; per cell the count of touching pairs is a difference of running sums.
+    cell = pi // per_cell
+    last = np.flatnonzero(np.r_[cell[1:] != cell[:-1], True])
+    counts = np.cumsum(near, axis=0, dtype=np.int32)[last]
+    counts[1:] -= counts[:-1].copy()
+    hit = np.zeros((c * steps, near.shape[1]), bool)
+    hit[cell[last]] = counts > 0
+    hit = hit.reshape(c, steps, -1)  # (C, T', S)
     # Weighted by how early the road is left: 1 at once, → 0 at the horizon, so that where
     # leaving is unavoidable (a dead end ahead) braking still lowers the risk.
-    first = hit.argmax(-1)
-    return np.where(hit.any(-1), 1.0 - first / steps, 0.0).mean(0)
+    first = hit.argmax(1)
+    return np.where(hit.any(1), 1.0 - first / steps, 0.0).mean(1)
+
+
+def _segment_distance_sq(
+    px: np.ndarray, py: np.ndarray, ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray
+) -> np.ndarray:
+    """Squared distance from points (px, py) to segments [(ax, ay), (bx, by)] (broadcast),
+    from coordinate arrays: no (..., 2) temporaries in the planner's hot loop, and no square
+    root (the callers compare with squared thresholds)."""
+    dx, dy = bx - ax, by - ay
+    px, py = px - ax, py - ay
+    t = (px * dx + py * dy) / np.maximum(dx * dx + dy * dy, 1e-12).astype(dx.dtype)
+    np.clip(t, 0.0, 1.0, out=t)
+    px -= t * dx
+    py -= t * dy
+    return px * px + py * py
 
 
 def _near_pairs(
-    discs: np.ndarray, a: np.ndarray, b: np.ndarray, reach: np.ndarray, chunk: int = 4
+    discs: np.ndarray, a: np.ndarray, b: np.ndarray, reach: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The (disc, segment) pairs closer than `reach` (G,) metres, and their squared distances.
-
-    discs: (C, T, K, 2) disc centres (flattened in this order for the returned disc index);
-    a, b: (G, 2) segment ends. Segments whose bounding box is out of reach of the bounding
-    box of a chunk of `chunk` time steps are skipped before any exact distance is taken:
-    the candidates run along one path, so each chunk sees only the boundary next to it.
-    """
-    c, t, k, _ = discs.shape
-    index = np.arange(c * t * k).reshape(c, t, k)
-    seg_lo, seg_hi = np.minimum(a, b), np.maximum(a, b)
-    pis, gis, ds = [], [], []
-    for t0 in range(0, t, chunk):
-        pts = discs[:, t0 : t0 + chunk].reshape(-1, 2)
-        lo, hi = pts.min(0), pts.max(0)
-        gap = np.maximum(np.maximum(seg_lo - hi, lo - seg_hi), 0.0)
-        segs = np.flatnonzero((gap * gap).sum(-1) < reach * reach)
-        if len(segs) == 0:
-            continue
-        d = point_segment_distance_sq(pts[:, None], a[segs][None], b[segs][None])  # (P', G')
-        p_local, g_local = np.nonzero(d < reach[segs] ** 2)
-        pis.append(index[:, t0 : t0 + chunk].reshape(-1)[p_local])
-        gis.append(segs[g_local])
-        ds.append(d[p_local, g_local])
-    if not pis:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, np.zeros(0)
-    return np.concatenate(pis), np.concatenate(gis), np.concatenate(ds)
+    """The (disc, segment) pairs closer than `reach` (G,) metres: disc indices (ascending),
+    segment indices and squared distances (float32), for discs (P, 2) and segments from a to b
+    (G, 2). Segments out of reach of the discs' bounding box are dropped before any exact
+    distance is taken (at a junction the map holds many boundaries away from the path)."""
+    lo, hi = discs.min(0), discs.max(0)
+    gap = np.maximum(np.maximum(np.minimum(a, b) - hi, lo - np.maximum(a, b)), 0.0)
+    segs = np.flatnonzero((gap * gap).sum(-1) < reach * reach)
+    p = discs.astype(np.float32)
+    s = np.concatenate([a[segs], b[segs]], 1).astype(np.float32).T  # (4, G')
+    d = _segment_distance_sq(p[:, :1], p[:, 1:], s[0], s[1], s[2], s[3])  # (P, G')
+    pi, g = np.nonzero(d < (reach[segs] ** 2).astype(np.float32))
+    return pi, segs[g], d[pi, g]

@@ -136,15 +136,49 @@ def time_to_collision(
 ) -> np.ndarray:
     """Constant-velocity time to collision of the ego with each agent: (A,) seconds, `horizon`
     where no overlap is predicted within it. ego_box (5,), ego_velocity (2,) m/s; boxes (A, 5),
-    velocities (A, 2). Boxes keep their headings."""
+    velocities (A, 2). Boxes keep their headings.
+
+    Only agents whose circumscribed circle comes within reach of the ego's over [0, horizon]
+    (closest approach of the centres under the relative velocity) are tested box by box:
+    the others cannot overlap at any τ, so the result is the same, at a fraction of the cost."""
+    ego_box = np.asarray(ego_box, np.float64)
+    boxes = np.asarray(boxes, np.float64)
+    first = np.full(len(boxes), horizon)
+    rel = boxes[:, :2] - ego_box[:2]
+    vel = np.asarray(velocities, np.float64) - np.asarray(ego_velocity, np.float64)
+    when = np.clip(-(rel * vel).sum(1) / np.maximum((vel * vel).sum(1), 1e-12), 0.0, horizon)
+    closest = rel + when[:, None] * vel
+    reach = _circumradius(ego_box) + _circumradius(boxes)
+    can = np.flatnonzero((closest * closest).sum(1) < reach * reach)
+    if len(can) == 0:
+        return first
     tau = np.arange(1, round(horizon / dt) + 1) * dt  # (T,)
-    ego = np.broadcast_to(np.asarray(ego_box, np.float64), (len(tau), 5)).copy()
+    ego = np.broadcast_to(ego_box, (len(tau), 5)).copy()
     ego[:, :2] += tau[:, None] * np.asarray(ego_velocity)
-    other = np.broadcast_to(boxes, (len(tau), *boxes.shape)).copy()  # (T, A, 5)
-    other[..., :2] += tau[:, None, None] * velocities[None]
-    hit = boxes_overlap(ego[:, None], other)  # (T, A)
-    first = np.where(hit.any(0), tau[hit.argmax(0)], horizon)
+    other = np.broadcast_to(boxes[can], (len(tau), len(can), 5)).copy()  # (T, A', 5)
+    other[..., :2] += tau[:, None, None] * np.asarray(velocities, np.float64)[can][None]
+    hit = boxes_overlap(ego[:, None], other)  # (T, A')
+    first[can] = np.where(hit.any(0), tau[hit.argmax(0)], horizon)
     return first
+
+
+def _circumradius(boxes: np.ndarray) -> np.ndarray:
+    """Half the diagonal of boxes (..., 5): no point of the box is farther from its centre."""
+    return 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
+
+
+def overlapping(ego_box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """`boxes_overlap` of the ego box (5,) with boxes (A, 5), testing by the separating axes
+    only the boxes whose circumscribed circles meet the ego's."""
+    boxes = np.asarray(boxes, np.float64)
+    ego_box = np.asarray(ego_box, np.float64)
+    rel = boxes[:, :2] - ego_box[:2]
+    reach = _circumradius(ego_box) + _circumradius(boxes)
+    hit = np.zeros(len(boxes), bool)
+    can = np.flatnonzero((rel * rel).sum(1) < reach * reach)
+    if len(can):
+        hit[can] = boxes_overlap(ego_box, boxes[can])
+    return hit
 
 
 # --- ground-truth road ----------------------------------------------------------------------
@@ -323,7 +357,7 @@ class Collision(SafetyMetric):
         self._first = -1.0
 
     def update(self, frame: SafetyFrame) -> dict[str, float]:
-        hit = boxes_overlap(frame.ego_box, frame.agent_boxes)
+        hit = overlapping(frame.ego_box, frame.agent_boxes)
         if hit.any() and self._first < 0:
             self._first = frame.time
         return {"collision": float(hit.any()), "collided_agents": float(hit.sum())}
@@ -579,16 +613,20 @@ def _gather(
     frames: list[tuple[np.ndarray, np.ndarray]], ids: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions (A, F, 2) and validity (A, F) of agents `ids` over `frames` (sorted ids,
-    positions), one searchsorted per frame."""
+    positions): one search over the frames' concatenated (frame, id) keys, which are sorted
+    because each frame's ids are."""
     target = np.zeros((len(ids), len(frames), 2))
-    valid = np.zeros((len(ids), len(frames)), bool)
-    for t, (sorted_ids, pos) in enumerate(frames):
-        if len(sorted_ids) == 0:
-            continue
-        j = np.clip(np.searchsorted(sorted_ids, ids), 0, len(sorted_ids) - 1)
-        hit = sorted_ids[j] == ids
-        valid[:, t] = hit
-        target[hit, t] = pos[j[hit]]
+    sizes = [len(sorted_ids) for sorted_ids, _ in frames]
+    if not len(ids) or not sum(sizes):
+        return target, np.zeros((len(ids), len(frames)), bool)
+    keys = np.concatenate([sorted_ids for sorted_ids, _ in frames])
+    lo = min(int(keys.min()), int(ids.min()))
+    span = max(int(keys.max()), int(ids.max())) - lo + 1
+    keys = keys - lo + np.repeat(np.arange(len(frames)) * span, sizes)
+    query = (ids - lo)[:, None] + np.arange(len(frames))[None] * span  # (A, F)
+    j = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+    valid = keys[j] == query
+    target[valid] = np.concatenate([pos for _, pos in frames])[j[valid]]
     return target, valid
 
 
@@ -653,5 +691,6 @@ __all__ = [
     "boxes_overlap",
     "composite_score",
     "in_patch",
+    "overlapping",
     "time_to_collision",
 ]

@@ -28,40 +28,62 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _best_start(lines: np.ndarray, p: np.ndarray, heading: float):
-    """(element, segment, fraction, reversed) of the best projection of `p` on `lines` (L, N,
-    2), or None when no line is near enough and aligned."""
+def _best_starts(lines: np.ndarray, p: np.ndarray, heading: np.ndarray) -> list:
+    """Per agent, (element, segment, fraction, reversed) of the best projection of its
+    position `p` (A, 2) with `heading` (A,) on `lines` (L, N, 2), or None when no line is near
+    enough and aligned: all agents against all segments at once, (A, L, N-1)."""
     a, b = lines[:, :-1], lines[:, 1:]
     d = b - a
-    dd = np.maximum((d * d).sum(-1), 1e-12)
-    t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
-    dist = np.linalg.norm(a + t[..., None] * d - p, axis=-1)  # (L, N-1)
-    err = _wrap(np.arctan2(d[..., 1], d[..., 0]) - heading)
+    dd = np.maximum((d * d).sum(-1), 1e-12)  # (L, N-1)
+    rel = p[:, None, None] - a[None]  # (A, L, N-1, 2)
+    t = np.clip((rel * d).sum(-1) / dd, 0.0, 1.0)
+    dist = np.linalg.norm(a + t[..., None] * d - p[:, None, None], axis=-1)
+    err = _wrap(np.arctan2(d[..., 1], d[..., 0]) - heading[:, None, None])
     rev = np.abs(err) > np.pi / 2
     err = np.where(rev, _wrap(err + np.pi), err)
     ok = (dist < MAX_OFFSET_M) & (np.abs(err) < MAX_ANGLE) & (dd > 1e-6)
-    if not ok.any():
-        return None
-    cost = np.where(ok, dist + ANGLE_COST_M * np.abs(err), np.inf)
-    e, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    return int(e), int(j), float(t[e, j]), bool(rev[e, j])
-
-
-def _successor(lines: np.ndarray, end: np.ndarray, direction: float, used: set[int]):
-    """The line (oriented) that continues from `end` best aligned with `direction`, or None."""
-    best, best_cost = None, np.inf
-    for e, line in enumerate(lines):
-        if e in used:
+    cost = np.where(ok, dist + ANGLE_COST_M * np.abs(err), np.inf).reshape(len(p), -1)
+    best = cost.argmin(1)
+    out = []
+    for i, k in enumerate(best):
+        if not ok[i].any():
+            out.append(None)
             continue
-        for oriented in (line, line[::-1]):
-            gap = float(np.linalg.norm(oriented[0] - end))
-            if gap > JOIN_M:
-                continue
-            step = oriented[min(1, len(oriented) - 1)] - oriented[0]
-            err = abs(float(_wrap(np.arctan2(step[1], step[0]) - direction)))
-            if err < MAX_ANGLE and gap + ANGLE_COST_M * err < best_cost:
-                best, best_cost = (e, oriented), gap + ANGLE_COST_M * err
-    return best
+        e, j = np.unravel_index(int(k), ok.shape[1:])
+        out.append((int(e), int(j), float(t[i, e, j]), bool(rev[i, e, j])))
+    return out
+
+
+class _Ends:
+    """Both ends of every line, for finding successors: the first point and the direction of
+    the first segment of each line followed forwards (column 0) and backwards (column 1)."""
+
+    def __init__(self, lines: np.ndarray) -> None:
+        n = lines.shape[1]
+        self.start = np.stack([lines[:, 0], lines[:, -1]], 1)  # (L, 2, 2)
+        second = np.stack([lines[:, min(1, n - 1)], lines[:, n - 1 - min(1, n - 1)]], 1)
+        step = second - self.start
+        self.angle = np.arctan2(step[..., 1], step[..., 0])  # (L, 2)
+
+    def successor(self, end: np.ndarray, direction: float, used: set[int]):
+        """(element, reversed) of the line that continues from `end` best aligned with
+        `direction`, or None; ties go to the lower element, forwards first."""
+        gap = np.linalg.norm(self.start - end, axis=-1)
+        err = np.abs(_wrap(self.angle - direction))
+        ok = (gap <= JOIN_M) & (err < MAX_ANGLE)
+        ok[list(used)] = False
+        if not ok.any():
+            return None
+        cost = np.where(ok, gap + ANGLE_COST_M * err, np.inf)
+        e, o = np.unravel_index(int(np.argmin(cost)), ok.shape)
+        return int(e), bool(o)
+
+
+def _centerlines(points: np.ndarray, classes: np.ndarray) -> np.ndarray | None:
+    lines = np.asarray(points, np.float64)[np.asarray(classes) == MapClass.CENTERLINE]
+    if len(lines) == 0 or lines.shape[1] < 2:
+        return None
+    return lines
 
 
 def lane_anchor(
@@ -77,10 +99,25 @@ def lane_anchor(
     """(steps, 2) positions, scene frame, metres, every `dt` s at constant `speed` (m/s) along
     the agent's lane; None without a centerline near the agent at `origin` (2,) with
     `heading` (rad). points: (E, N, 2) map element means; classes: (E,)."""
-    lines = np.asarray(points, np.float64)[np.asarray(classes) == MapClass.CENTERLINE]
-    if len(lines) == 0 or lines.shape[1] < 2:
+    lines = _centerlines(points, classes)
+    if lines is None:
         return None
-    start = _best_start(lines, np.asarray(origin, np.float64), float(heading))
+    origin = np.asarray(origin, np.float64)[None]
+    start = _best_starts(lines, origin, np.array([float(heading)]))[0]
+    return _follow(lines, _Ends(lines), start, speed, steps, dt, max_links)
+
+
+def _follow(
+    lines: np.ndarray,
+    ends: _Ends,
+    start: tuple | None,
+    speed: float,
+    steps: int,
+    dt: float,
+    max_links: int,
+) -> np.ndarray | None:
+    """The anchor (steps, 2) from `start` (see `_best_starts`) along `lines` and up to
+    `max_links` successors."""
     if start is None:
         return None
     e, j, t, rev = start
@@ -93,11 +130,11 @@ def lane_anchor(
     for _ in range(max_links):
         end, prev = path[-1][-1], (path[-1][-2] if len(path[-1]) > 1 else path[-2][-1])
         step = end - prev
-        nxt = _successor(lines, end, float(np.arctan2(step[1], step[0])), used)
+        nxt = ends.successor(end, float(np.arctan2(step[1], step[0])), used)
         if nxt is None:
             break
         used.add(nxt[0])
-        path.append(nxt[1][1:])
+        path.append((lines[nxt[0]][::-1] if nxt[1] else lines[nxt[0]])[1:])
     path = np.concatenate(path)
     seg = np.linalg.norm(np.diff(path, axis=0), axis=-1)
     keep = np.concatenate([[True], seg > 1e-6])
@@ -136,11 +173,16 @@ def batch_anchors(
     a = len(heading)
     out = np.zeros((a, steps, 2), np.float32)
     ok = np.zeros(a, bool)
-    for i in range(a):
-        if not history_valid[i, -1]:
-            continue
+    lines = _centerlines(points, classes)
+    live = np.flatnonzero(history_valid[:, -1])
+    if lines is None or len(live) == 0:
+        return out, ok
+    ends = _Ends(lines)
+    origins = history[live, -1].astype(np.float64)
+    starts = _best_starts(lines, origins, heading[live].astype(np.float64))
+    for i, start in zip(live, starts, strict=True):
         speed = current_speed(history[i], history_valid[i])
-        path = lane_anchor(points, classes, history[i, -1], float(heading[i]), speed, steps)
+        path = _follow(lines, ends, start, speed, steps, 0.1, 4)
         if path is not None:
             out[i], ok[i] = path, True
     return out, ok
