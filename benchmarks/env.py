@@ -9,10 +9,13 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   of constant velocity (``--predictor RUN``, else a randomly initialised predictor of the
   default HiVT-64 size: throughput does not depend on the weights);
 - ``pipeline_mapper_predictor_sim_s_per_s``: the trained mapper in the loop (``--mapper RUN``,
-  default the quick reference LRPD mapper ``models/reference/quick/mapper-lrpd``) and the
-  predictor; the ``_map_update_0p5`` keys run perception and mapping every 0.5 s instead of
-  every step (``map_update_s``, the map carried by the ego's motion in between), with
-  constant velocity and with mapper + predictor;
+  default the quick reference LRPD mapper ``models/reference/quick/mapper-lrpd``) and a
+  trained predictor (``--loop-predictor RUN``, default the quick reference
+  ``models/reference/quick/predictor-lrpd``: the pair the quick bench's closed loop drives
+  with — trained forecasts, not random ones, because the planner's collision risk costs more
+  the more (agent, mode) pairs come near the ego); the ``_map_update_0p5`` keys run perception
+  and mapping every 0.5 s instead of every step (``map_update_s``, the map carried by the
+  ego's motion in between), with constant velocity and with mapper + predictor;
 - ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
   fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
 - ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
@@ -30,6 +33,7 @@ map_estimate, forecaster, safety_metrics and planner, wrapped on the env instanc
 is the rest of the step (observation assembly, lane matching, the bicycle model).
 
     python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN] [--mapper RUN]
+        [--loop-predictor RUN]
 """
 
 from __future__ import annotations
@@ -52,7 +56,9 @@ import numpy as np  # noqa: E402
 import simbench.env  # noqa: E402, F401  (registers the ids)
 from simbench.env.planner import LanePlanner  # noqa: E402
 
-REFERENCE_MAPPER = Path(__file__).resolve().parents[1] / "models/reference/quick/mapper-lrpd"
+REFERENCES = Path(__file__).resolve().parents[1] / "models/reference/quick"
+REFERENCE_MAPPER = REFERENCES / "mapper-lrpd"
+REFERENCE_PREDICTOR = REFERENCES / "predictor-lrpd"
 
 CONFIG = {
     "scenario": "correlated",
@@ -115,9 +121,11 @@ class StageTimer:
                 self.wrap(name, owner, method)
 
 
-def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, float, dict]:
+def pipeline(
+    seconds: float, seed: int, extra: dict, actions: list | None = None
+) -> tuple[float, float, float, dict]:
     """(sim s per wall s, per CPU s, mean vehicles, CPU ms per step of each stage) of env +
-    planner over `seconds`."""
+    planner over `seconds`; the planner's actions are appended to `actions` if given."""
     env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds, **extra})
     obs, _ = env.reset(seed=seed)
     planner = LanePlanner.for_env(env, rng=np.random.default_rng(seed))
@@ -127,7 +135,10 @@ def pipeline(seconds: float, seed: int, extra: dict) -> tuple[float, float, floa
     vehicles, steps, done = [], 0, False
     with Clock() as clock:
         while not done:
-            obs, _, term, trunc, _ = env.step(planner.act(obs))
+            action = planner.act(obs)
+            if actions is not None:
+                actions.append(action.tolist())
+            obs, _, term, trunc, _ = env.step(action)
             vehicles.append(len(env.unwrapped._history._frames[-1][0].ids) + 1)
             steps += 1
             done = term or trunc
@@ -203,6 +214,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--predictor", help="a trained predictor run (default: random weights)")
     parser.add_argument("--mapper", default=str(REFERENCE_MAPPER), help="a trained mapper run")
+    parser.add_argument(
+        "--loop-predictor",
+        default=str(REFERENCE_PREDICTOR),
+        help="the trained predictor run driven with the mapper",
+    )
     args = parser.parse_args()
     import torch
 
@@ -211,7 +227,12 @@ def main() -> None:
     sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
     vehicles = round((veh_pipe + veh_sim) / 2)
     hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
-    mapper = {"map_estimator": "mapper", "mapper_run": args.mapper}
+    mapper = {
+        "map_estimator": "mapper",
+        "mapper_run": args.mapper,
+        "forecaster": "predictor",
+        "predictor_run": args.loop_predictor,
+    }
     slow_map = {"map_update_s": 0.5}
     more = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -220,8 +241,8 @@ def main() -> None:
         pred, pred_cpu, _, pred_stages = pipeline(args.seconds, args.seed, extra)
         for key, change in (
             ("pipeline_map_update_0p5", slow_map),
-            ("pipeline_mapper_predictor", {**extra, **mapper}),
-            ("pipeline_mapper_predictor_map_update_0p5", {**extra, **mapper, **slow_map}),
+            ("pipeline_mapper_predictor", mapper),
+            ("pipeline_mapper_predictor_map_update_0p5", {**mapper, **slow_map}),
         ):
             wall, cpu, _, st = pipeline(args.seconds, args.seed, change)
             more[f"{key}_sim_s_per_s"] = round(wall, 3)

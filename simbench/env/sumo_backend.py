@@ -352,12 +352,15 @@ class SumoBackend(SimBackend):
             return None
         rows = []
         names = []
+        # The variable codes read once: each `ls.VAR_…` goes through the connection's proxy.
+        pos_v, angle_v, speed_v = ls.VAR_POSITION, ls.VAR_ANGLE, ls.VAR_SPEED
+        length_v, width_v = ls.VAR_LENGTH, ls.VAR_WIDTH
         for vid, r in results.items():
-            x, y = r[ls.VAR_POSITION]
+            x, y = r[pos_v]
             if x < _INVALID or y < _INVALID:
                 continue
             names.append(vid)
-            rows.append((x, y, r[ls.VAR_ANGLE], r[ls.VAR_SPEED], r[ls.VAR_LENGTH], r[ls.VAR_WIDTH]))
+            rows.append((x, y, r[angle_v], r[speed_v], r[length_v], r[width_v]))
         state = np.array(rows, np.float64).reshape(-1, 6)
         heading = sumo_angle_to_heading(state[:, 2])
         direction = np.stack([np.cos(heading), np.sin(heading)], 1)
