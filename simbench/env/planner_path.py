@@ -226,4 +226,3 @@ def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.n
     dd = np.maximum((d * d).sum(-1), 1e-12)
     t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
     return np.linalg.norm(p - a - t[..., None] * d, axis=-1)
-

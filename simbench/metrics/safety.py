@@ -59,18 +59,20 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
-import shapely
 from scipy.signal import savgol_coeffs
-from scipy.spatial import cKDTree
 
-from simbench.errors import ConfigError
+from simbench.metrics.boxes import (
+    TTC_HORIZON_S,
+    box_corners,
+    boxes_overlap,
+    overlapping,
+    time_to_collision,
+)
 from simbench.metrics.forecast import ForecastMetrics
+from simbench.metrics.road_context import LaneMatch, RoadContext
 from simbench.registry import Registry
-from simbench.roads.types import RoadMap
 
-TTC_HORIZON_S = 3.0
 TTC_THRESHOLD_S = 1.5
-OFFROAD_TOLERANCE_M = 0.3
 LANE_KEEPING_M = 1.0
 PROGRESS_TARGET = 0.5
 COMPOSITE_WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0, "lane": 2.0}
@@ -86,212 +88,6 @@ COMFORT_BOUNDS = {
 PATCH_HALF_LENGTH_M = 30.0
 PATCH_HALF_WIDTH_M = 15.0
 ALONE_WARN_S = 10.0
-_PIECE_M = 5.0  # centerlines are cut into pieces at most this long for the nearest-lane index
-
-
-# --- geometry -------------------------------------------------------------------------------
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """Corners (..., 4, 2) of boxes (..., 5) = [x, y, yaw, length, width], counter-clockwise."""
-    boxes = np.asarray(boxes, dtype=np.float64)
-    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-    hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
-    sx = np.array([1.0, -1.0, -1.0, 1.0])
-    sy = np.array([1.0, 1.0, -1.0, -1.0])
-    dx = sx * hl[..., None]
-    dy = sy * hw[..., None]
-    x = boxes[..., 0, None] + c[..., None] * dx - s[..., None] * dy
-    y = boxes[..., 1, None] + s[..., None] * dx + c[..., None] * dy
-    return np.stack([x, y], -1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Whether oriented boxes a (..., 5) and b (..., 5) overlap (broadcast), by the separating
-    axis theorem on the four edge normals. Touching boxes do not overlap."""
-    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
-    d = b[..., :2] - a[..., :2]
-    ua = np.stack([np.cos(a[..., 2]), np.sin(a[..., 2])], -1)
-    ub = np.stack([np.cos(b[..., 2]), np.sin(b[..., 2])], -1)
-    va = np.stack([-ua[..., 1], ua[..., 0]], -1)
-    vb = np.stack([-ub[..., 1], ub[..., 0]], -1)
-    separated = np.zeros(d.shape[:-1], bool)
-    for axis in (ua, va, ub, vb):
-        dist = np.abs((d * axis).sum(-1))
-        ra = 0.5 * a[..., 3] * np.abs((ua * axis).sum(-1)) + 0.5 * a[..., 4] * np.abs(
-            (va * axis).sum(-1)
-        )
-        rb = 0.5 * b[..., 3] * np.abs((ub * axis).sum(-1)) + 0.5 * b[..., 4] * np.abs(
-            (vb * axis).sum(-1)
-        )
-        separated |= dist >= ra + rb
-    return ~separated
-
-
-def time_to_collision(
-    ego_box: np.ndarray,
-    ego_velocity: np.ndarray,
-    boxes: np.ndarray,
-    velocities: np.ndarray,
-    horizon: float = TTC_HORIZON_S,
-    dt: float = 0.1,
-) -> np.ndarray:
-    """Constant-velocity time to collision of the ego with each agent: (A,) seconds, `horizon`
-    where no overlap is predicted within it. ego_box (5,), ego_velocity (2,) m/s; boxes (A, 5),
-    velocities (A, 2). Boxes keep their headings.
-
-    Only agents whose circumscribed circle comes within reach of the ego's over [0, horizon]
-    (closest approach of the centres under the relative velocity) are tested box by box:
-    the others cannot overlap at any τ, so the result is the same, at a fraction of the cost."""
-    ego_box = np.asarray(ego_box, np.float64)
-    boxes = np.asarray(boxes, np.float64)
-    first = np.full(len(boxes), horizon)
-    rel = boxes[:, :2] - ego_box[:2]
-    vel = np.asarray(velocities, np.float64) - np.asarray(ego_velocity, np.float64)
-    when = np.clip(-(rel * vel).sum(1) / np.maximum((vel * vel).sum(1), 1e-12), 0.0, horizon)
-    closest = rel + when[:, None] * vel
-    reach = _circumradius(ego_box) + _circumradius(boxes)
-    can = np.flatnonzero((closest * closest).sum(1) < reach * reach)
-    if len(can) == 0:
-        return first
-    tau = np.arange(1, round(horizon / dt) + 1) * dt  # (T,)
-    ego = np.broadcast_to(ego_box, (len(tau), 5)).copy()
-    ego[:, :2] += tau[:, None] * np.asarray(ego_velocity)
-    other = np.broadcast_to(boxes[can], (len(tau), len(can), 5)).copy()  # (T, A', 5)
-    other[..., :2] += tau[:, None, None] * np.asarray(velocities, np.float64)[can][None]
-    hit = boxes_overlap(ego[:, None], other)  # (T, A')
-    first[can] = np.where(hit.any(0), tau[hit.argmax(0)], horizon)
-    return first
-
-
-def _circumradius(boxes: np.ndarray) -> np.ndarray:
-    """Half the diagonal of boxes (..., 5): no point of the box is farther from its centre."""
-    return 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
-
-
-def overlapping(ego_box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """`boxes_overlap` of the ego box (5,) with boxes (A, 5), testing by the separating axes
-    only the boxes whose circumscribed circles meet the ego's."""
-    boxes = np.asarray(boxes, np.float64)
-    ego_box = np.asarray(ego_box, np.float64)
-    rel = boxes[:, :2] - ego_box[:2]
-    reach = _circumradius(ego_box) + _circumradius(boxes)
-    hit = np.zeros(len(boxes), bool)
-    can = np.flatnonzero((rel * rel).sum(1) < reach * reach)
-    if len(can):
-        hit[can] = boxes_overlap(ego_box, boxes[can])
-    return hit
-
-
-# --- ground-truth road ----------------------------------------------------------------------
-@dataclass(frozen=True)
-class LaneMatch:
-    """The ground-truth lane under a pose.
-
-    lane: index into the road map's lanes; s: arclength along it (m); offset: signed lateral
-    offset, left > 0 (m); distance: |offset| (m); heading: lane heading there (rad);
-    speed_limit: m/s; remaining: metres to the lane's end; dead_end: the lane has no successor.
-    """
-
-    lane: int
-    s: float
-    offset: float
-    distance: float
-    heading: float
-    speed_limit: float
-    remaining: float
-    dead_end: bool
-
-
-class RoadContext:
-    """Ground-truth road geometry for scoring: the drivable area (prepared for fast point
-    queries) and a nearest-lane index over centerline pieces (a KD-tree of piece midpoints)."""
-
-    def __init__(
-        self,
-        road_map: RoadMap,
-        offroad_tolerance: float = OFFROAD_TOLERANCE_M,
-        turnarounds: frozenset[tuple[str, str]] = frozenset(),
-    ) -> None:
-        """turnarounds: (lane id, successor id) links that are U-turns; a lane whose every
-        successor is one is a dead end (the ego cannot make the turn)."""
-        lanes = road_map.lane_graph.lanes
-        if not lanes:
-            raise ConfigError("the road map has no lanes; closed-loop scoring needs a lane graph")
-        self.road_map = road_map
-        self.lane_ids = [ln.id for ln in lanes]
-        self.area = road_map.drivable_area
-        self._area_tol = self.area.buffer(offroad_tolerance)
-        shapely.prepare(self.area)
-        shapely.prepare(self._area_tol)
-        starts, ends, owner, s0 = [], [], [], []
-        for i, lane in enumerate(lanes):
-            pts = lane.centerline
-            seg = np.diff(pts, axis=0)
-            length = np.linalg.norm(seg, axis=1)
-            knots = np.concatenate([[0.0], np.cumsum(length)])[:-1]
-            pieces = np.maximum(1, np.ceil(length / _PIECE_M).astype(np.int64))
-            j = np.repeat(np.arange(len(seg)), pieces)
-            k = np.arange(len(j)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-            f0 = (k / pieces[j])[:, None]
-            f1 = ((k + 1) / pieces[j])[:, None]
-            starts.append(pts[j] + f0 * seg[j])
-            ends.append(pts[j] + f1 * seg[j])
-            s0.append(knots[j] + f0[:, 0] * length[j])
-            owner.append(np.full(len(j), i))
-        self._a = np.concatenate(starts)
-        self._b = np.concatenate(ends)
-        self._owner = np.concatenate(owner)
-        self._s0 = np.concatenate(s0)
-        d = self._b - self._a
-        self._len = np.linalg.norm(d, axis=1)
-        self._heading = np.arctan2(d[:, 1], d[:, 0])
-        self._tree = cKDTree(0.5 * (self._a + self._b))
-        self._lane_len = np.array([ln.length for ln in lanes])
-        self._limit = np.array([ln.speed_limit for ln in lanes])
-        self._dead_end = np.array(
-            [all((ln.id, s) in turnarounds for s in ln.successors) for ln in lanes]
-        )
-
-    def match(self, xy: np.ndarray, heading: float) -> LaneMatch:
-        """The lane minimising distance + 2 m/rad · |heading error| among the pieces near `xy`
-        (2,) (the 16 nearest pieces when none lies within 10 m)."""
-        xy = np.asarray(xy, np.float64)
-        cand = np.asarray(self._tree.query_ball_point(xy, 10.0), np.int64)
-        if len(cand) == 0:
-            _, cand = self._tree.query(xy, k=min(16, len(self._a)))
-            cand = np.atleast_1d(cand)
-        a, d, length = self._a[cand], self._b[cand] - self._a[cand], self._len[cand]
-        rel = xy - a
-        t = np.clip((rel * d).sum(1) / np.maximum(length**2, 1e-12), 0.0, 1.0)
-        off = rel - t[:, None] * d
-        dist = np.linalg.norm(off, axis=1)
-        err = np.abs((heading - self._heading[cand] + np.pi) % (2 * np.pi) - np.pi)
-        best = int(np.argmin(dist + 2.0 * err))
-        i = int(cand[best])
-        lane = int(self._owner[i])
-        cross = d[best, 0] * rel[best, 1] - d[best, 1] * rel[best, 0]
-        s = float(self._s0[i] + t[best] * length[best])
-        return LaneMatch(
-            lane=lane,
-            s=s,
-            offset=float(np.copysign(dist[best], cross)),
-            distance=float(dist[best]),
-            heading=float(self._heading[i]),
-            speed_limit=float(self._limit[lane]),
-            remaining=float(self._lane_len[lane] - s),
-            dead_end=bool(self._dead_end[lane]),
-        )
-
-    def outside(self, boxes: np.ndarray) -> np.ndarray:
-        """Whether each box (..., 5) has a corner outside the drivable area beyond the
-        tolerance: (...) bool."""
-        corners = box_corners(boxes)
-        inside = shapely.contains_xy(self._area_tol, corners[..., 0], corners[..., 1])
-        return ~inside.all(-1)
-
-    def on_road(self, xy: np.ndarray) -> np.ndarray:
-        """Whether points (..., 2) lie on the drivable area (no tolerance)."""
-        xy = np.asarray(xy, np.float64)
-        return shapely.contains_xy(self.area, xy[..., 0], xy[..., 1])
 
 
 # --- per-step input -------------------------------------------------------------------------
