@@ -214,7 +214,7 @@ def _segment_distance_sq(
     root (the callers compare with squared thresholds)."""
     dx, dy = bx - ax, by - ay
     px, py = px - ax, py - ay
-    t = (px * dx + py * dy) / np.maximum(dx * dx + dy * dy, 1e-12).astype(dx.dtype)
+    t = (px * dx + py * dy) / np.maximum(dx * dx + dy * dy, 1e-12)  # a weak scalar: keeps float32
     np.clip(t, 0.0, 1.0, out=t)
     px -= t * dx
     py -= t * dy
