@@ -60,6 +60,20 @@ REFERENCES = Path(__file__).resolve().parents[1] / "models/reference/quick"
 REFERENCE_MAPPER = REFERENCES / "mapper-lrpd"
 REFERENCE_PREDICTOR = REFERENCES / "predictor-lrpd"
 
+
+def models_in_loop(
+    mapper: str | Path = REFERENCE_MAPPER, predictor: str | Path = REFERENCE_PREDICTOR
+) -> dict:
+    """The env config that puts a trained mapper and a trained predictor in the loop (default:
+    the quick reference LRPD pair, the one the bench's closed loop drives with)."""
+    return {
+        "map_estimator": "mapper",
+        "mapper_run": str(mapper),
+        "forecaster": "predictor",
+        "predictor_run": str(predictor),
+    }
+
+
 CONFIG = {
     "scenario": "correlated",
     "road_seed": 1,
@@ -227,12 +241,7 @@ def main() -> None:
     sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
     vehicles = round((veh_pipe + veh_sim) / 2)
     hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
-    mapper = {
-        "map_estimator": "mapper",
-        "mapper_run": args.mapper,
-        "forecaster": "predictor",
-        "predictor_run": args.loop_predictor,
-    }
+    mapper = models_in_loop(args.mapper, args.loop_predictor)
     slow_map = {"map_update_s": 0.5}
     more = {}
     with tempfile.TemporaryDirectory() as tmp:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tarfile
@@ -28,16 +29,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-REFERENCES = ROOT / "models/reference/quick"
+sys.path.insert(0, str(HERE))
+from env import models_in_loop  # noqa: E402
+
 CONFIGS = {
     "cv_map_update_0p5": {"map_update_s": 0.5},
-    "mapper_predictor_map_update_0p5": {
-        "map_update_s": 0.5,
-        "map_estimator": "mapper",
-        "mapper_run": str(REFERENCES / "mapper-lrpd"),
-        "forecaster": "predictor",
-        "predictor_run": str(REFERENCES / "predictor-lrpd"),
-    },
+    "mapper_predictor_map_update_0p5": {"map_update_s": 0.5, **models_in_loop()},
 }
 
 
@@ -46,7 +43,6 @@ def worker(spec: str) -> None:
     import torch
 
     torch.set_num_threads(1)
-    sys.path.insert(0, str(HERE))
     from env import pipeline
 
     job = json.loads(spec)
@@ -78,11 +74,6 @@ def run(code: Path, job: dict) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def median(values: list[float]) -> float:
-    v = sorted(values)
-    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", help="git revision to compare with")
@@ -107,9 +98,11 @@ def main() -> None:
                 runs["current"].append(run(ROOT, job))
             row = {}
             for side, results in runs.items():
-                row[f"{side}_cpu_sim_s_per_s"] = round(median([r["cpu"] for r in results]), 3)
+                row[f"{side}_cpu_sim_s_per_s"] = round(
+                    statistics.median([r["cpu"] for r in results]), 3
+                )
                 row[f"{side}_stage_cpu_ms_per_step"] = {
-                    k: round(median([r["stages"][k] for r in results]), 2)
+                    k: round(statistics.median([r["stages"][k] for r in results]), 2)
                     for k in results[0]["stages"]
                 }
             speed = row["current_cpu_sim_s_per_s"] / row["baseline_cpu_sim_s_per_s"]

@@ -28,7 +28,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from env import CONFIG, REFERENCE_MAPPER, REFERENCE_PREDICTOR  # noqa: E402
+from env import CONFIG, models_in_loop  # noqa: E402
 
 from simbench.env.planner import LanePlanner  # noqa: E402
 
@@ -47,10 +47,7 @@ def main() -> None:
         **CONFIG,
         "episode_s": args.steps * 0.1 + 1.0,
         "map_update_s": 0.5,
-        "map_estimator": "mapper",
-        "mapper_run": str(REFERENCE_MAPPER),
-        "forecaster": "predictor",
-        "predictor_run": str(REFERENCE_PREDICTOR),
+        **models_in_loop(),
     }
     env = gym.make("simbench/ClosedLoop-v0", config=config)
     obs, _ = env.reset(seed=args.seed)

@@ -195,8 +195,8 @@ def departure_risk(
     # by cell; per cell the count of touching pairs is a difference of running sums.
     cell = pi // per_cell
     last = np.flatnonzero(np.r_[cell[1:] != cell[:-1], True])
-    counts = np.cumsum(near, axis=0, dtype=np.int32)[last]
-    counts[1:] -= counts[:-1].copy()
+    running = np.cumsum(near, axis=0, dtype=np.int32)[last]
+    counts = np.diff(running, axis=0, prepend=np.zeros((1, running.shape[1]), np.int32))
     hit = np.zeros((c * steps, near.shape[1]), bool)
     hit[cell[last]] = counts > 0
     hit = hit.reshape(c, steps, -1)  # (C, T', S)

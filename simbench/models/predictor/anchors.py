@@ -22,6 +22,8 @@ MAX_OFFSET_M = 4.0  # a centerline farther than this from the agent is not its l
 MAX_ANGLE = np.deg2rad(45.0)  # nor one whose direction differs more than this
 JOIN_M = 2.5  # a successor starts within this of the end of the current line
 ANGLE_COST_M = 3.0  # metres per radian of heading error when choosing lines
+DT_S = 0.1  # the anchor's time step
+MAX_LINKS = 4  # successors followed at most
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -93,8 +95,8 @@ def lane_anchor(
     heading: float,
     speed: float,
     steps: int,
-    dt: float = 0.1,
-    max_links: int = 4,
+    dt: float = DT_S,
+    max_links: int = MAX_LINKS,
 ) -> np.ndarray | None:
     """(steps, 2) positions, scene frame, metres, every `dt` s at constant `speed` (m/s) along
     the agent's lane; None without a centerline near the agent at `origin` (2,) with
@@ -182,7 +184,7 @@ def batch_anchors(
     starts = _best_starts(lines, origins, heading[live].astype(np.float64))
     for i, start in zip(live, starts, strict=True):
         speed = current_speed(history[i], history_valid[i])
-        path = _follow(lines, ends, start, speed, steps, 0.1, 4)
+        path = _follow(lines, ends, start, speed, steps, DT_S, MAX_LINKS)
         if path is not None:
             out[i], ok[i] = path, True
     return out, ok
