@@ -36,6 +36,7 @@ from scipy.stats import chi2
 
 from simbench.errors import ConfigError, SimbenchError
 from simbench.uncertainty import FullGauss, PolylineDistribution
+from simbench.uncertainty.validation import broadcast_shape
 
 DEFAULT_LEVELS: tuple[float, ...] = (0.5, 0.9, 0.99)
 
@@ -137,7 +138,7 @@ def gaussian_kl(
         raise ConfigError(f"gaussian_kl: true dim {truth.dim} != predicted dim {dist.dim}")
     cols = truth.scale_tril.mT.movedim(-2, 0)  # (2N, ..., 2N): column j of S_t in row j
     delta = (dist.mean - truth.mean).unsqueeze(0)  # (1, ..., 2N)
-    shape = torch.broadcast_shapes(cols.shape[1:], delta.shape[1:])
+    shape = broadcast_shape(tuple(cols.shape[1:]), tuple(delta.shape[1:]))
     residuals = torch.cat([cols.expand(truth.dim, *shape), delta.expand(1, *shape)], 0)
     log_det_p, quad = dist.log_det_and_inv_quad(residuals)
     trace, mahal = quad[:-1].sum(0), quad[-1]

@@ -29,7 +29,7 @@ from typing import ClassVar, Self
 import torch
 
 from simbench.errors import ConfigError, SimbenchError
-from simbench.uncertainty.validation import check_finite, check_tensor
+from simbench.uncertainty.validation import broadcast_shape, check_finite, check_tensor
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -169,8 +169,8 @@ class PolylineDistribution(ABC):
                 f"{self.name}: x has last dimension {x.shape[-1]}, expected dim = 2N = {self.dim}"
             )
         try:
-            torch.broadcast_shapes(tuple(x.shape), tuple(self.mean.shape))
-        except RuntimeError:
+            broadcast_shape(tuple(x.shape), tuple(self.mean.shape))
+        except ValueError:
             raise ConfigError(
                 f"{self.name}: x with shape {tuple(x.shape)} does not broadcast against the "
                 f"batch mean shape {tuple(self.mean.shape)}"

@@ -17,6 +17,7 @@ from simbench.uncertainty.base import KappaLike, PolylineDistribution
 from simbench.uncertainty.heads import HEADS
 from simbench.uncertainty.transforms import SCALE_FLOOR, positive
 from simbench.uncertainty.validation import (
+    broadcast_shape,
     check_cholesky_values,
     check_dim,
     check_finite,
@@ -35,7 +36,7 @@ def solve_lower(tril: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
     """
     batch = tuple(tril.shape[:-2])
     dim = tril.shape[-1]
-    out = tuple(torch.broadcast_shapes(tuple(r.shape[:-1]), batch))
+    out = broadcast_shape(tuple(r.shape[:-1]), batch)
     lead = out[: len(out) - len(batch)]
     tail = out[len(out) - len(batch) :]
     if tail != batch:

@@ -7,6 +7,7 @@ configured with a wrong dimension or rank fails at construction, not deep inside
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from simbench.errors import ConfigError
@@ -159,11 +160,18 @@ def as_kappa(head: str, kappa: float | torch.Tensor, like: torch.Tensor) -> torc
 def check_broadcast(head: str, name: str, t: torch.Tensor, batch: tuple[int, ...]) -> None:
     """Check that `t` broadcasts to the batch shape `batch` without changing it."""
     try:
-        out = torch.broadcast_shapes(tuple(t.shape), batch)
-    except RuntimeError:
+        out = broadcast_shape(tuple(t.shape), batch)
+    except ValueError:
         out = None
     if out != batch:
         raise ConfigError(
             f"{head}: {name} with shape {tuple(t.shape)} does not broadcast to the batch shape "
             f"{batch}"
         )
+
+
+def broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """The broadcast of `shapes` (ValueError where they do not broadcast). Shape arithmetic
+    only: `torch.broadcast_shapes` imports sympy on its first call (≈ 0.8 s CPU) and costs
+    0.1 ms a call after, in the closed loop's per-step mapper and predictor calls."""
+    return tuple(int(n) for n in np.broadcast_shapes(*shapes))

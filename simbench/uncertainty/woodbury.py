@@ -40,6 +40,8 @@ from typing import Any, NamedTuple
 import torch
 from torch.autograd.function import once_differentiable
 
+from simbench.uncertainty.validation import broadcast_shape
+
 _MAX_JITTER_TRIES = 12
 #: Floats per (b, 2N, R) block of one chunk (1 MiB in float32): small enough to stay in cache
 #: and to be recycled by the allocator instead of page-faulted afresh.
@@ -290,7 +292,7 @@ def lrpd_log_det_and_inv_quad(
     """
     batch = tuple(diag.shape[:-1])
     dim, rank = diag.shape[-1], factor.shape[-1]
-    out = tuple(torch.broadcast_shapes(tuple(r.shape[:-1]), batch))
+    out = broadcast_shape(tuple(r.shape[:-1]), batch)
     lead = out[: len(out) - len(batch)]
     tail = out[len(out) - len(batch) :]
     if tail != batch:  # r broadcasts a size-1 batch dim: repeat the parameters
