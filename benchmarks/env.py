@@ -16,6 +16,11 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   the more (agent, mode) pairs come near the ego); the ``_map_update_0p5`` keys run perception
   and mapping every 0.5 s instead of every step (``map_update_s``, the map carried by the
   ego's motion in between), with constant velocity and with mapper + predictor;
+- ``..._vector{B}`` keys: the same two configurations with perception every 0.5 s in the vector
+  env (``gym.make_vec``, `simbench.env.vector`) of ``--num-envs`` B envs, each in a worker
+  process, one planner per env here, the mapper's and predictor's calls batched across the
+  envs; CPU time is this process's plus the workers' (read from /proc), so the ``cpu_`` rate is
+  per core; the wall rate uses both cores;
 - ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
   fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
 - ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
@@ -33,7 +38,7 @@ map_estimate, forecaster, safety_metrics and planner, wrapped on the env instanc
 is the rest of the step (observation assembly, lane matching, the bicycle model).
 
     python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN] [--mapper RUN]
-        [--loop-predictor RUN]
+        [--loop-predictor RUN] [--num-envs 8]
 """
 
 from __future__ import annotations
@@ -163,6 +168,39 @@ def pipeline(
     return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles)), stages
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def vector_pipeline(seconds: float, seed: int, extra: dict, num_envs: int) -> tuple[float, float]:
+    """(sim s per wall s, per CPU s of this process and the workers) of the vector env of
+    `num_envs` envs + one planner per env over `seconds` of each env."""
+    from gymnasium.vector.utils import iterate
+
+    config = {**CONFIG, "episode_s": seconds, **extra}
+    envs = gym.make_vec("simbench/ClosedLoop-v0", num_envs=num_envs, config=config)
+    obs, _ = envs.reset(seed=[seed + i for i in range(num_envs)])
+    space = envs.single_action_space
+    planners = [
+        LanePlanner(None, space.low, space.high, np.random.default_rng(seed + i))
+        for i in range(num_envs)
+    ]
+    pids = [p.pid for p in envs._processes]
+    steps = round(seconds / 0.1)
+    workers0 = sum(_cpu_s(pid) for pid in pids)
+    with Clock() as clock:
+        for _ in range(steps):
+            split = iterate(envs.observation_space, obs)
+            actions = np.stack([p.act(o) for p, o in zip(planners, split, strict=True)])
+            obs, *_ = envs.step(actions)
+    workers = sum(_cpu_s(pid) for pid in pids) - workers0
+    envs.close()
+    simulated = num_envs * steps * 0.1
+    return simulated / clock.wall, simulated / (clock.cpu + workers)
+
+
 def sim_only(seconds: float, seed: int) -> tuple[float, float, float]:
     """(sim s per wall s, per CPU s, mean vehicles) of the SUMO backend stepping the ego."""
     env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds}).unwrapped
@@ -233,6 +271,7 @@ def main() -> None:
         default=str(REFERENCE_PREDICTOR),
         help="the trained predictor run driven with the mapper",
     )
+    parser.add_argument("--num-envs", type=int, default=8, help="envs of the vector env runs")
     args = parser.parse_args()
     import torch
 
@@ -257,6 +296,13 @@ def main() -> None:
             more[f"{key}_sim_s_per_s"] = round(wall, 3)
             more[f"cpu_{key}_sim_s_per_s"] = round(cpu, 3)
             more[f"stage_cpu_ms_per_step_{key.removeprefix('pipeline_')}"] = st
+        for key, change in (
+            ("pipeline_map_update_0p5", slow_map),
+            ("pipeline_mapper_predictor_map_update_0p5", {**mapper, **slow_map}),
+        ):
+            wall, cpu = vector_pipeline(args.seconds, args.seed, change, args.num_envs)
+            more[f"{key}_vector{args.num_envs}_sim_s_per_s"] = round(wall, 3)
+            more[f"cpu_{key}_vector{args.num_envs}_sim_s_per_s"] = round(cpu, 3)
     out = {
         "pipeline_sim_s_per_s": round(pipe, 3),
         "sim_only_sim_s_per_s": round(sim, 2),

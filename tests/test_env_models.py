@@ -1,22 +1,14 @@
-"""The env with learned components: a (tiny, untrained) mapper run and predictor run on disk."""
+"""The env with learned components: a (tiny, untrained) mapper run and predictor run on disk
+(fixtures `mapper_run`, `predictor_run` in conftest)."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
-from safetensors.torch import save_file
 
 import simbench.env  # noqa: F401
-from simbench.config import to_dict
 from simbench.errors import ConfigError, InputFileError
-from simbench.io import atomic_write_json
-from simbench.models.mapper.config import mapper_config_from_dict
-from simbench.models.predictor.config import PredictorConfig
-from simbench.models.predictor.model import HiVTPredictor
-from simbench.train.mapper import RunSpec, build_mapper, write_final
-from simbench.train.predictor import PredictorRunConfig
 
 SMALL = {
     "road_source": "procedural",
@@ -29,49 +21,6 @@ SMALL = {
     "map_rank": 4,
     "num_modes": 2,
 }
-
-
-@pytest.fixture(scope="module")
-def mapper_run(tmp_path_factory):
-    cfg = mapper_config_from_dict(
-        {
-            "model": {
-                "head": "lrpd",
-                "rank": 2,
-                "num_queries": 6,
-                "encoder_channels": [4, 4, 4],
-                "d_model": 16,
-                "num_heads": 2,
-                "num_layers": 1,
-                "dim_feedforward": 16,
-            }
-        }
-    )
-    out = tmp_path_factory.mktemp("mapper")
-    write_final(build_mapper(cfg.model, 0), RunSpec(cfg, (), None, 0, 1), out, step=0)
-    return out
-
-
-@pytest.fixture(scope="module")
-def predictor_run(tmp_path_factory):
-    cfg = PredictorRunConfig(
-        model=PredictorConfig(
-            embed_dim=16,
-            num_heads=2,
-            temporal_layers=1,
-            global_layers=1,
-            num_modes=2,
-            map_rank=4,
-            map_embed_dim=16,
-        )
-    )
-    out = tmp_path_factory.mktemp("predictor")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = HiVTPredictor(cfg.model)
-    save_file(model.state_dict(), str(out / "model.safetensors"))
-    atomic_write_json(out / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
-    return out
 
 
 def test_mapper_estimate_and_predictor_forecasts_reach_the_observation(mapper_run, predictor_run):

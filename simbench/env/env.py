@@ -23,6 +23,10 @@ when the next step would take its front past the lane's end, or standing within 
 truncated after `episode_s`.
 `step` after the end raises `EpisodeStateError`; `reset` starts a new episode.
 
+Model calls: `step_requests` is `step` as a generator that yields its map-estimate and
+forecast calls as requests (`simbench.env.requests`); `step` answers them one by one, the
+vector env (`simbench.env.vector`) batches them across its envs.
+
 Seeds: ``reset(seed=s)`` spawns independent road, traffic and noise seeds from
 ``SeedSequence(s)``, so equal seeds give equal episodes whatever ran before. ``reset`` options
 (none changes the spaces): ``road_seed``, ``traffic_seed``, ``noise_seed`` (ints ≥ 0) replace
@@ -49,6 +53,7 @@ from simbench.env.forecasters import (
 )
 from simbench.env.history import TrackHistory
 from simbench.env.map_estimators import MAP_ESTIMATORS, MapEstimator
+from simbench.env.requests import ForecastRequest, MapRequest, Requests, serve
 from simbench.env.roads import cached_build
 from simbench.env.route import Route, RouteGraph
 from simbench.env.signals import CrossingWatch, NetworkLinks, observe_signals
@@ -201,12 +206,18 @@ class ClosedLoopEnv(gym.Env):
         lane = self._match(self._ego)
         self._route_rng = np.random.default_rng(route_ss)
         self._route = self._plan_route(lane)
-        obs, _ = self._observe(current, lane)
+        obs, _ = serve(self._observe(current, lane))
         self._last_obs = obs
         self._state = "running"
         return obs, {"time_s": 0.0, "road_seed": road_seed, **self._backend.start_info}
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        return serve(self.step_requests(action))
+
+    def step_requests(
+        self, action: Any
+    ) -> Requests[tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]]:
+        """`step` as a generator of its model requests (module docstring)."""
         if self._state != "running":
             what = "the episode has ended" if self._state == "done" else "no episode is running"
             raise EpisodeStateError(f"step() called but {what}; call reset() first")
@@ -226,7 +237,7 @@ class ClosedLoopEnv(gym.Env):
         self._history.push(frame)
         lane = self._match(ego)
         ran_red = self._crossings.ran_red(self._road.lane_ids[lane.lane], frame.signals)
-        obs, record = self._observe(frame, lane)
+        obs, record = yield from self._observe(frame, lane)
         self._last_obs = obs
         velocity = cfg.kinematics.velocity(ego, steer)
         metrics = self._scorer.update(
@@ -319,7 +330,7 @@ class ClosedLoopEnv(gym.Env):
 
     def _observe(
         self, frame: Frame, lane: LaneMatch
-    ) -> tuple[dict[str, np.ndarray], ForecastRecord]:
+    ) -> Requests[tuple[dict[str, np.ndarray], ForecastRecord]]:
         cfg = self.config
         assert self._extractor is not None
         pose = frame.ego[:3]
@@ -347,11 +358,14 @@ class ClosedLoopEnv(gym.Env):
                 )
                 observation = self._corruptor.corrupt(patch, self._noise_rng, boxes)
             rank = cfg.map_rank if cfg.map_uncertainty == "full" else 0
-            self._map = (self._estimator.estimate(patch, observation, rank), pose.copy())
+            estimate = yield MapRequest(self._estimator, patch, observation, rank)
+            self._map = (estimate, pose.copy())
         estimate = self._select_map(carry_map(*self._map, pose))
         chosen = near[: cfg.max_agents]
         ids = frame.ids[chosen]
-        forecast = self._forecaster.forecast(self._history.tracks(ids, pose), estimate)
+        forecast = yield ForecastRequest(
+            self._forecaster, self._history.tracks(ids, pose), estimate
+        )
         obs = self._pack(frame, lane, estimate, chosen, rel, rot, forecast)
         obs["route"][:] = waypoint
         s_ego, _ = self._route.locate(pose[:2])

@@ -23,10 +23,12 @@ as for the predictor's agent-frame scales).
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -72,6 +74,9 @@ class Forecaster(ABC):
     """History + map estimate -> `ForecastArrays` with K modes over F steps of `dt`."""
 
     name: ClassVar[str]
+    # Batched: answers many scenes in one call and keeps no per-episode state (shared by the
+    # envs of a vector env, `simbench.env.vector`).
+    batched: ClassVar[bool] = False
 
     def __init__(self, num_modes: int, future_steps: int, dt: float = 0.1) -> None:
         self.num_modes = num_modes
@@ -80,6 +85,12 @@ class Forecaster(ABC):
 
     @abstractmethod
     def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays: ...
+
+    def forecast_batch(
+        self, items: Sequence[tuple[AgentHistory, MapEstimate]]
+    ) -> list[ForecastArrays]:
+        """`forecast` of each (history, map estimate) in `items` (a predictor batches)."""
+        return [self.forecast(*item) for item in items]
 
     def _constant_velocity(
         self, current: np.ndarray, velocity: np.ndarray, heading: np.ndarray
@@ -131,6 +142,7 @@ class PredictorForecaster(Forecaster):
     """A trained predictor run (`simbench.train.predictor.load_predictor`)."""
 
     name = "predictor"
+    batched = True
 
     def __init__(
         self,
@@ -166,19 +178,18 @@ class PredictorForecaster(Forecaster):
 
     def _extras(self, history: AgentHistory, m: MapEstimate, a1: int, pad, t) -> dict:
         """The invariant covariance features and the lane anchors, for predictors that read
-        them: Σ of each element rebuilt as diag(D) + L·Lᵀ from the estimate's marginals and
-        factor rows (D = diag(marginal) − rowsum(L²), as the planner samples it)."""
+        them: Σ of each element is diag(D) + L·Lᵀ from the estimate's marginals and factor
+        rows (D = diag(marginal) − rowsum(L²), as the planner samples it), its blocks read
+        off the factor rows."""
         from simbench.models.predictor.anchors import batch_anchors
-        from simbench.models.predictor.map_features import invariant_features
+        from simbench.models.predictor.map_features import invariant_features_lowrank
 
         out = {}
         if self.invariant:
-            e, n = m.mean.shape[:2]
-            rows = m.lowrank.reshape(e, 2 * n, -1).astype(np.float64)
-            var = np.stack([m.point_cov[..., 0, 0], m.point_cov[..., 1, 1]], -1).reshape(e, -1)
+            rows = m.lowrank.astype(np.float64)  # (E, N, 2, R)
+            var = np.stack([m.point_cov[..., 0, 0], m.point_cov[..., 1, 1]], -1)
             d = np.maximum(var - (rows**2).sum(-1), 0.0)
-            dense = rows @ rows.transpose(0, 2, 1) + d[:, :, None] * np.eye(2 * n)
-            out["map_invariant"] = t(pad(invariant_features(m.mean, dense)))
+            out["map_invariant"] = t(pad(invariant_features_lowrank(m.mean, rows, d)))
         if self.anchors:
             path, ok = batch_anchors(
                 history.position[:a1],
@@ -193,11 +204,48 @@ class PredictorForecaster(Forecaster):
         return out
 
     def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
+        return self.forecast_batch([(history, map_estimate)])[0]
+
+    def forecast_batch(
+        self, items: Sequence[tuple[AgentHistory, MapEstimate]]
+    ) -> list[ForecastArrays]:
+        """One forward for all `items`, their scenes padded to the most agents and elements
+        (masked: a scene's forecasts do not depend on the others, up to float rounding)."""
+        torch = self._torch
+        scenes = [self._input(history, m) for history, m in items]
+        with torch.inference_mode():
+            out = self.model(stack_inputs(scenes))
+            loc = out.loc_scene().double().numpy()
+            prob = out.probs.double().numpy()
+            # Axis-aligned bound of the rotated local-frame scales: |R| b.
+            c = out.heading.cos().abs().double()[..., None, None]
+            s = out.heading.sin().abs().double()[..., None, None]
+            b = out.scale.double()  # (B, A, K, F, 2)
+            scale = torch.stack([c * b[..., 0] + s * b[..., 1], s * b[..., 0] + c * b[..., 1]], -1)
+            scale = scale.numpy()
+        forecasts = []
+        for i, (history, _) in enumerate(items):
+            a1 = min(len(history.position), self.max_agents)
+            fc = ForecastArrays(loc[i, 1:a1], prob[i, 1:a1], scale[i, 1:a1])
+            if a1 < len(history.position):  # agents beyond the model's max_agents: CV
+                rest = self._constant_velocity(
+                    history.position[a1:, -1], history.velocity[a1:], history.heading[a1:]
+                )
+                fc = ForecastArrays(
+                    np.concatenate([fc.loc, rest.loc]),
+                    np.concatenate([fc.prob, rest.prob]),
+                    np.concatenate([fc.scale, rest.scale]),
+                )
+            forecasts.append(fc)
+        return forecasts
+
+    def _input(self, history: AgentHistory, m: MapEstimate):
+        """One scene's `PredictorInput` (batch of 1): the ego and the first agents up to the
+        model's `max_agents`, the map with its low-rank rows cut or padded to the model's R."""
         torch = self._torch
         from simbench.models.predictor.inputs import PredictorInput
 
         a1 = min(len(history.position), self.max_agents)
-        m = map_estimate
         lowrank = np.zeros((*m.lowrank.shape[:3], self.rank), np.float32)
         r = min(self.rank, m.lowrank.shape[-1])
         lowrank[..., :r] = m.lowrank[..., :r]
@@ -214,7 +262,7 @@ class PredictorForecaster(Forecaster):
         def t(x: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(x)).to(dtype)[None]
 
-        inp = PredictorInput(
+        return PredictorInput(
             history=t(history.position[:a1]),
             history_valid=t(history.valid[:a1], torch.bool),
             heading=t(history.heading[:a1]),
@@ -227,26 +275,31 @@ class PredictorForecaster(Forecaster):
             map_mask=t(emask, torch.bool),
             **self._extras(history, m, a1, pad, t),
         )
-        with torch.inference_mode():
-            out = self.model(inp)
-            loc = out.loc_scene()[0, 1:].double().numpy()
-            prob = out.probs[0, 1:].double().numpy()
-            c, s = torch.cos(out.heading[0, 1:]), torch.sin(out.heading[0, 1:])
-            b = out.scale[0, 1:].double()  # local frame (A, K, F, 2)
-            # Axis-aligned bound of the rotated scales: |R| b.
-            c = c.abs().double()[:, None, None]
-            s = s.abs().double()[:, None, None]
-            scale = torch.stack([c * b[..., 0] + s * b[..., 1], s * b[..., 0] + c * b[..., 1]], -1)
-        a = len(history.position) - 1
-        if a1 - 1 < a:  # agents beyond the model's max_agents: constant velocity
-            rest = self._constant_velocity(
-                history.position[a1:, -1], history.velocity[a1:], history.heading[a1:]
-            )
-            loc = np.concatenate([loc, rest.loc])
-            prob = np.concatenate([prob, rest.prob])
-            scale = np.concatenate([scale.numpy(), rest.scale])
-            return ForecastArrays(loc, prob, scale)
-        return ForecastArrays(loc, prob, scale.numpy())
+
+
+def stack_inputs(scenes: Sequence[Any]) -> Any:
+    """One `PredictorInput` of the batch-of-1 `scenes`, each padded along dim 1 (agents or map
+    elements) to the longest with zeros (False in the masks); the scene itself when alone."""
+    import torch
+
+    if len(scenes) == 1:
+        return scenes[0]
+    first = scenes[0]
+    stacked = {}
+    for f in dataclasses.fields(first):
+        parts = [getattr(s, f.name) for s in scenes]
+        if parts[0] is None:
+            stacked[f.name] = None
+            continue
+        width = max(p.shape[1] for p in parts)
+        padded = []
+        for p in parts:
+            if p.shape[1] < width:
+                extra = p.new_zeros((1, width - p.shape[1], *p.shape[2:]))
+                p = torch.cat([p, extra], 1)
+            padded.append(p)
+        stacked[f.name] = torch.cat(padded, 0)
+    return type(first)(**stacked)
 
 
 __all__ = [

@@ -28,6 +28,7 @@ marginals, "none" zeroes all) and keeps the `max_map_elements` nearest elements.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from pathlib import Path
 from typing import ClassVar
 
@@ -47,6 +48,9 @@ class MapEstimator(ABC):
 
     name: ClassVar[str]
     needs_observation: ClassVar[bool] = True
+    # A batched estimator answers many frames in one call and keeps no per-episode state, so
+    # the envs of a vector env share one instance (`simbench.env.vector`).
+    batched: ClassVar[bool] = False
 
     @classmethod
     def create(
@@ -58,6 +62,12 @@ class MapEstimator(ABC):
     @abstractmethod
     def estimate(self, patch: MapPatch, obs: Observation | None, rank: int) -> MapEstimate:
         """The map estimate of one frame, ego frame; lowrank (E, N, 2, rank)."""
+
+    def estimate_batch(
+        self, items: Sequence[tuple[MapPatch, Observation | None, int]]
+    ) -> list[MapEstimate]:
+        """`estimate` of each (patch, obs, rank) in `items` (a learned estimator batches)."""
+        return [self.estimate(*item) for item in items]
 
 
 MAP_ESTIMATORS: Registry[type[MapEstimator]] = Registry("map estimator")
@@ -202,6 +212,7 @@ class MapperMap(MapEstimator):
     """A trained mapper run (see the module docstring); raster at the mapper's resolution."""
 
     name = "mapper"
+    batched = True
 
     def __init__(self, run: str | Path, bev: BevRange, num_points: int, min_score: float) -> None:
         import torch
@@ -233,44 +244,96 @@ class MapperMap(MapEstimator):
         return cls(config.mapper_run, bev, num_points, min_score)
 
     def estimate(self, patch: MapPatch, obs: Observation | None, rank: int) -> MapEstimate:
+        return self.estimate_batch([(patch, obs, rank)])[0]
+
+    def estimate_batch(
+        self, items: Sequence[tuple[MapPatch, Observation | None, int]]
+    ) -> list[MapEstimate]:
+        """One forward for all `items`: rasters stacked, proposals padded (masked)."""
         from simbench.perception.raster import rasterize
 
-        if obs is None:
-            raise ConfigError("the mapper map estimator needs the corrupted observation")
         torch = self._torch
-        raster = rasterize(obs, self.bev, self.resolution).astype(np.float32) / np.float32(255.0)
-        proposals = None
-        if self.model.uses_proposals:
-            from simbench.models.mapper.model import Proposals
-
-            proposals = Proposals(
-                classes=torch.from_numpy(np.asarray(obs.classes, np.int64)[None]),
-                points=torch.from_numpy(np.asarray(obs.points, np.float32)[None]),
-                visible=torch.from_numpy(np.asarray(obs.visible, bool)[None]),
-                mask=torch.ones((1, len(obs.classes)), dtype=torch.bool),
-            )
+        for _, obs, _ in items:
+            if obs is None:
+                raise ConfigError("the mapper map estimator needs the corrupted observation")
+        rasters = [
+            rasterize(obs, self.bev, self.resolution).astype(np.float32) / np.float32(255.0)
+            for _, obs, _ in items
+        ]
+        proposals = self._proposals([obs for _, obs, _ in items])
         with torch.inference_mode():
-            out = self.model(torch.from_numpy(raster[None]), proposals)[-1]
+            out = self.model(torch.from_numpy(np.stack(rasters)), proposals)[-1]
             dist = self.model.distribution(out, self.kappa)
-            scores = out.logits[0].sigmoid()
-            best, cls = scores.max(-1)
-            keep = (best >= self.min_score).numpy()
-            marg = dist.marginals()[0].numpy()[keep]
+            best, cls = out.logits.sigmoid().max(-1)
+            marginals = dist.marginals().numpy()
             factor = getattr(dist, "factor", None)
-            n = self.model.cfg.num_points
-            e = int(keep.sum())
-            lowrank = np.zeros((e, n, 2, rank), np.float32)
-            if factor is not None and rank > 0:
-                f = (factor[0] * self.kappa**0.5).numpy()[keep]
-                r = min(rank, f.shape[-1])
-                lowrank[..., :r] = f.reshape(e, n, 2, -1)[..., :r]
-            return MapEstimate(
-                classes=cls.numpy()[keep].astype(np.int64),
-                scores=best.numpy()[keep].astype(np.float32),
-                mean=out.points[0].numpy()[keep].astype(np.float32),
-                point_cov=marg.astype(np.float32),
-                lowrank=lowrank,
+            if factor is not None:
+                factor = (factor * self.kappa**0.5).numpy()
+            points, best, cls = out.points.numpy(), best.numpy(), cls.numpy()
+        return [
+            self._element_estimate(
+                points[b],
+                best[b],
+                cls[b],
+                marginals[b],
+                None if factor is None else factor[b],
+                rank,
             )
+            for b, (_, _, rank) in enumerate(items)
+        ]
+
+    def _proposals(self, observations: list[Observation]):
+        """The observations as the mapper's query proposals, padded to the longest (None for a
+        mapper without proposals)."""
+        if not self.model.uses_proposals:
+            return None
+        torch = self._torch
+        from simbench.models.mapper.model import Proposals
+
+        width = max(len(o.classes) for o in observations)
+        b, n = len(observations), self.model.cfg.num_points
+        classes = np.full((b, width), -1, np.int64)  # -1: padding
+        points = np.zeros((b, width, n, 2), np.float32)
+        visible = np.zeros((b, width, n), bool)
+        mask = np.zeros((b, width), bool)
+        for i, o in enumerate(observations):
+            e = len(o.classes)
+            classes[i, :e] = o.classes
+            points[i, :e] = o.points
+            visible[i, :e] = o.visible
+            mask[i, :e] = True
+        return Proposals(
+            classes=torch.from_numpy(classes),
+            points=torch.from_numpy(points),
+            visible=torch.from_numpy(visible),
+            mask=torch.from_numpy(mask),
+        )
+
+    def _element_estimate(
+        self,
+        points: np.ndarray,
+        best: np.ndarray,
+        cls: np.ndarray,
+        marginals: np.ndarray,
+        factor: np.ndarray | None,
+        rank: int,
+    ) -> MapEstimate:
+        """One frame's estimate from its queries: those scoring below `min_score` dropped."""
+        keep = best >= self.min_score
+        n = self.model.cfg.num_points
+        e = int(keep.sum())
+        lowrank = np.zeros((e, n, 2, rank), np.float32)
+        if factor is not None and rank > 0:
+            f = factor[keep]
+            r = min(rank, f.shape[-1])
+            lowrank[..., :r] = f.reshape(e, n, 2, -1)[..., :r]
+        return MapEstimate(
+            classes=cls[keep].astype(np.int64),
+            scores=best[keep].astype(np.float32),
+            mean=points[keep].astype(np.float32),
+            point_cov=marginals[keep].astype(np.float32),
+            lowrank=lowrank,
+        )
 
 
 __all__ = [

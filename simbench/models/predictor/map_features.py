@@ -66,23 +66,69 @@ def invariant_features(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
     if e == 0:
         return np.zeros((0, n, INVARIANT_DIM), np.float32)
     blocks = cov.reshape(e, n, 2, n, 2).transpose(0, 1, 3, 2, 4)  # (E, N, N, 2, 2)
+    idx = np.arange(n)
+
+    def form(u: np.ndarray, v: np.ndarray, j: np.ndarray) -> np.ndarray:
+        return np.einsum("eni,enij,enj->en", u, blocks[:, idx, j], v[:, j])
+
+    return _features(mean, form)
+
+
+def invariant_features_lowrank(mean: np.ndarray, rows: np.ndarray, diag: np.ndarray) -> np.ndarray:
+    """`invariant_features` of Σ = diag(D) + L·Lᵀ without forming the 2N × 2N matrix: the
+    quadratic forms uᵢᵀ Σᵢⱼ vⱼ from the factor rows projected on u and v (equal up to rounding).
+
+    mean: (E, N, 2) metres; rows: (E, N, 2, R) the rows of L per point coordinate, metres;
+    diag: (E, N, 2) D per point coordinate, m².
+    """
+    mean = np.asarray(mean, np.float64)
+    rows = np.asarray(rows, np.float64)
+    diag = np.asarray(diag, np.float64)
+    e, n = mean.shape[:2]
+    if e == 0:
+        return np.zeros((0, n, INVARIANT_DIM), np.float32)
+    idx = np.arange(n)
+    projected: dict[int, np.ndarray] = {}  # id(u) -> (E, N, R) uᵢᵀ Lᵢ, u is t or n
+
+    def project(u: np.ndarray) -> np.ndarray:
+        if id(u) not in projected:
+            projected[id(u)] = np.einsum("eni,enir->enr", u, rows)
+        return projected[id(u)]
+
+    def form(u: np.ndarray, v: np.ndarray, j: np.ndarray) -> np.ndarray:
+        out = np.einsum("enr,enr->en", project(u), project(v)[:, j])
+        same = j == idx  # D only where a point is its own partner
+        out[:, same] += (u * diag * v).sum(-1)[:, same]
+        return out
+
+    return _features(mean, form)
+
+
+def _features(mean: np.ndarray, form) -> np.ndarray:
+    """The features from `form(u, v, j)`: (E, N) uᵢᵀ Σ(i, j[i]) v_j[i] for directions u, v
+    (E, N, 2) and partner indices j (N,)."""
+    n = mean.shape[1]
+    idx = np.arange(n)
     t = tangents(mean)
     nrm = np.stack([-t[..., 1], t[..., 0]], -1)
-    idx = np.arange(n)
-    own = blocks[:, idx, idx]  # (E, N, 2, 2)
-    var_t = np.einsum("eni,enij,enj->en", t, own, t)
-    var_n = np.einsum("eni,enij,enj->en", nrm, own, nrm)
-    c_tn = np.einsum("eni,enij,enj->en", t, own, nrm)
+    var_t, var_n = form(t, t, idx), form(nrm, nrm, idx)
+    c_tn = form(t, nrm, idx)
     s_t, s_n = np.sqrt(np.maximum(var_t, 0.0)), np.sqrt(np.maximum(var_n, 0.0))
 
-    def corr(u: np.ndarray, lag: int) -> np.ndarray:
+    def corr(u: np.ndarray, s: np.ndarray, lag: int) -> np.ndarray:
         j = _partner(n, lag)
-        cross = np.einsum("eni,enij,enj->en", u, blocks[:, idx, j], u[:, j])
-        s = np.sqrt(np.maximum(np.einsum("eni,enij,enj->en", u, own, u), 0.0))
-        return cross / (s * s[:, j] + _EPS)
+        return form(u, u, j) / (s * s[:, j] + _EPS)
 
     out = np.stack(
-        [s_t, s_n, c_tn / (s_t * s_n + _EPS), corr(nrm, 1), corr(t, 1), corr(nrm, _FAR_LAG)], -1
+        [
+            s_t,
+            s_n,
+            c_tn / (s_t * s_n + _EPS),
+            corr(nrm, s_n, 1),
+            corr(t, s_t, 1),
+            corr(nrm, s_n, _FAR_LAG),
+        ],
+        -1,
     )
     return np.clip(out, -50.0, 50.0).astype(np.float32)
 
