@@ -14,6 +14,7 @@ from simbench.models.predictor.map_features import (
     INVARIANT_DIM,
     diagonal_only,
     invariant_features,
+    invariant_features_lowrank,
 )
 from simbench.models.predictor.perturb import perturb_maps
 from tests.test_predictor_model import _double, _scene
@@ -65,6 +66,22 @@ def test_invariant_features_of_known_structures():
     full = rigid @ rigid.T + 0.01 * np.eye(2 * n)
     assert np.allclose(np.diag(diagonal_only(full[None])[0]), np.diag(full))
     assert not invariant_features(mean, diagonal_only(full[None]))[0][:, 3:].any()
+
+
+@pytest.mark.parametrize(("e", "n", "r"), [(6, 20, 16), (3, 1, 2), (4, 6, 3), (0, 20, 4)])
+def test_invariant_features_from_factor_rows_equal_the_dense_ones(e, n, r):
+    """The env's path (2 × 2 blocks from the rows of L, no 2N × 2N matrix) against the dense
+    Σ = diag(D) + L·Lᵀ, including polylines shorter than the lag of 5 (partners wrap back)."""
+    rng = np.random.default_rng(n)
+    mean = np.cumsum(rng.normal(size=(e, n, 2)), 1)
+    rows = rng.normal(size=(e, n, 2, r)) * 0.3
+    d = rng.uniform(0.0, 0.1, size=(e, n, 2))
+    flat = rows.reshape(e, 2 * n, r)
+    dense = flat @ flat.transpose(0, 2, 1) + d.reshape(e, 2 * n)[:, :, None] * np.eye(2 * n)
+    expected = invariant_features(mean, dense)
+    got = invariant_features_lowrank(mean, rows, d)
+    assert got.shape == expected.shape == (e, n, INVARIANT_DIM)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
 
 
 def _segments(**kw) -> PredictorConfig:
