@@ -20,7 +20,9 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   env (``gym.make_vec``, `simbench.env.vector`) of ``--num-envs`` B envs, each in a worker
   process, one planner per env here, the mapper's and predictor's calls batched across the
   envs; CPU time is this process's plus the workers' (read from /proc), so the ``cpu_`` rate is
-  per core; the wall rate uses both cores;
+  per core; the wall rate uses both cores. The baseline in the same run, ``..._lone{B}``: the
+  same B episodes (seeds seed … seed + B − 1) one after the other in one env, per CPU second;
+  ``..._vector_over_lone`` the ratio of the two CPU rates;
 - ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
   fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
 - ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
@@ -301,8 +303,13 @@ def main() -> None:
             ("pipeline_mapper_predictor_map_update_0p5", {**mapper, **slow_map}),
         ):
             wall, cpu = vector_pipeline(args.seconds, args.seed, change, args.num_envs)
+            seeds = range(args.seed, args.seed + args.num_envs)
+            lone_cpu_s = sum(args.seconds / pipeline(args.seconds, s, change)[1] for s in seeds)
+            lone = args.num_envs * args.seconds / lone_cpu_s
             more[f"{key}_vector{args.num_envs}_sim_s_per_s"] = round(wall, 3)
             more[f"cpu_{key}_vector{args.num_envs}_sim_s_per_s"] = round(cpu, 3)
+            more[f"cpu_{key}_lone{args.num_envs}_sim_s_per_s"] = round(lone, 3)
+            more[f"cpu_{key}_vector_over_lone"] = round(cpu / lone, 3)
     out = {
         "pipeline_sim_s_per_s": round(pipe, 3),
         "sim_only_sim_s_per_s": round(sim, 2),

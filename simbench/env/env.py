@@ -52,7 +52,7 @@ from simbench.env.forecasters import (
     PredictorForecaster,
 )
 from simbench.env.history import TrackHistory
-from simbench.env.map_estimators import MAP_ESTIMATORS, MapEstimator
+from simbench.env.map_estimators import MAP_ESTIMATORS, MapEstimator, carry_map
 from simbench.env.requests import ForecastRequest, MapRequest, Requests, serve
 from simbench.env.roads import cached_build
 from simbench.env.route import Route, RouteGraph
@@ -445,24 +445,6 @@ class ClosedLoopEnv(gym.Env):
             obs["agent_state"][:a, 2] = wrap_angle(frame.heading[chosen] - frame.ego[2])
             obs["agent_state"][:a, 3:] = frame.velocity[chosen] @ rot
         return obs
-
-
-def carry_map(est: MapEstimate, seen_at: np.ndarray, pose: np.ndarray) -> MapEstimate:
-    """`est`, made in the ego frame of pose `seen_at` (x, y, yaw), in the frame of `pose`:
-    means moved rigidly, covariances and low-rank rows rotated (the same law, new axes)."""
-    if np.array_equal(seen_at, pose):
-        return est
-    # row vectors: p_world = p @ R(seen)ᵀ + t_seen and p_ego = (p_world − t) @ R(pose)
-    m = rotation(float(seen_at[2])).T @ rotation(float(pose[2]))
-    shift = (seen_at[:2] - pose[:2]) @ rotation(float(pose[2]))
-    m32 = m.astype(np.float32)
-    return MapEstimate(
-        classes=est.classes,
-        scores=est.scores,
-        mean=(est.mean @ m32 + shift.astype(np.float32)).astype(np.float32),
-        point_cov=(m32.T @ est.point_cov @ m32).astype(np.float32),
-        lowrank=np.einsum("ji,enjr->enir", m32, est.lowrank).astype(np.float32),
-    )
 
 
 def _reset_options(options: dict[str, Any] | None) -> dict[str, int]:

@@ -22,7 +22,8 @@ factor (the covariance is D + L·Lᵀ with D diagonal, so D = diag(marginal) −
   distribution gives the marginals and, for LRPD, √κ·L.
 
 The env then applies `map_uncertainty` ("full", "diag" keeps only the diagonal of the
-marginals, "none" zeroes all) and keeps the `max_map_elements` nearest elements.
+marginals, "none" zeroes all) and keeps the `max_map_elements` nearest elements; between
+perception frames it carries the last estimate by the ego's motion (`carry_map`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import numpy as np
 
 from simbench.env.config import DEFAULT_MIN_SCORE, ClosedLoopConfig
 from simbench.errors import ConfigError
+from simbench.geometry import rotation
 from simbench.models.predictor.data import MapEstimate
 from simbench.perception.config import NoiseConfig
 from simbench.perception.observation import Observation
@@ -336,12 +338,31 @@ class MapperMap(MapEstimator):
         )
 
 
+def carry_map(est: MapEstimate, seen_at: np.ndarray, pose: np.ndarray) -> MapEstimate:
+    """`est`, made in the ego frame of pose `seen_at` (x, y, yaw), in the frame of `pose`:
+    means moved rigidly, covariances and low-rank rows rotated (the same law, new axes)."""
+    if np.array_equal(seen_at, pose):
+        return est
+    # row vectors: p_world = p @ R(seen)ᵀ + t_seen and p_ego = (p_world − t) @ R(pose)
+    m = rotation(float(seen_at[2])).T @ rotation(float(pose[2]))
+    shift = (seen_at[:2] - pose[:2]) @ rotation(float(pose[2]))
+    m32 = m.astype(np.float32)
+    return MapEstimate(
+        classes=est.classes,
+        scores=est.scores,
+        mean=(est.mean @ m32 + shift.astype(np.float32)).astype(np.float32),
+        point_cov=(m32.T @ est.point_cov @ m32).astype(np.float32),
+        lowrank=np.einsum("ji,enjr->enir", m32, est.lowrank).astype(np.float32),
+    )
+
+
 __all__ = [
     "MAP_ESTIMATORS",
     "MapEstimator",
     "MapperMap",
     "ObservationMap",
     "OracleMap",
+    "carry_map",
     "lowrank_plus_diagonal",
     "point_marginals",
 ]
