@@ -12,18 +12,8 @@ from simbench.env import ClosedLoopEnv
 from simbench.env.errors import InvalidActionError
 from simbench.env.vector import ClosedLoopVectorEnv
 from simbench.errors import ConfigError, SimbenchError
+from tests.test_env_models import SMALL  # 1-s episodes, small spaces
 
-SMALL = {
-    "road_source": "procedural",
-    "road_params": {"num_blocks": 2},
-    "road_seed": 0,
-    "episode_s": 1.0,
-    "traffic": {"warmup_s": 3.5, "insertion_rate": 1.0},
-    "max_agents": 4,
-    "max_map_elements": 8,
-    "map_rank": 4,
-    "num_modes": 2,
-}
 SEEDS = [3, 4]
 
 
