@@ -390,10 +390,15 @@ class ClosedLoopEnv(gym.Env):
                 stacklevel=2,
             )
         cov = est.point_cov[keep]
-        lowrank = np.zeros((len(keep), self.num_points, 2, cfg.map_rank), np.float32)
+        same_rank = est.lowrank.shape[-1] == cfg.map_rank and est.lowrank.dtype == np.float32
+        if cfg.map_uncertainty == "full" and same_rank:
+            lowrank = est.lowrank[keep]  # a fresh array already, no padding needed
+        else:
+            lowrank = np.zeros((len(keep), self.num_points, 2, cfg.map_rank), np.float32)
         if cfg.map_uncertainty == "full":
-            r = min(cfg.map_rank, est.lowrank.shape[-1])
-            lowrank[..., :r] = est.lowrank[keep][..., :r]
+            if not same_rank:
+                r = min(cfg.map_rank, est.lowrank.shape[-1])
+                lowrank[..., :r] = est.lowrank[keep][..., :r]
         elif cfg.map_uncertainty == "diag":
             cov = cov * np.eye(2, dtype=cov.dtype)
         else:

@@ -38,6 +38,8 @@ acceleration (m/s²) and front steering angle (rad) of the bicycle model.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from gymnasium import spaces
 
@@ -107,10 +109,32 @@ def empty_observation(space: spaces.Dict) -> dict[str, np.ndarray]:
 def clip_observation(obs: dict[str, np.ndarray], space: spaces.Dict) -> dict[str, np.ndarray]:
     """Clip the Box entries of `obs` into their bounds, in place (float32 rounding and
     far-off values must not leave the space)."""
+    for key, low, high in _float_bounds(space):
+        np.clip(obs[key], low, high, out=obs[key])
+    return obs
+
+
+_BOUNDS: dict[int, tuple[spaces.Dict, list]] = {}
+
+
+def _float_bounds(space: spaces.Dict) -> list[tuple[str, Any, Any]]:
+    """(key, low, high) of the float32 Boxes of `space`, a bound that is the same everywhere
+    as one float32 scalar (clipping against a scalar is several times faster than against an
+    array of the observation's size; the result is the same). Cached per space."""
+    cached = _BOUNDS.get(id(space))
+    if cached is not None and cached[0] is space:
+        return cached[1]
+    out = []
     for key, sub in space.spaces.items():
         if isinstance(sub, spaces.Box) and sub.dtype == np.float32:
-            np.clip(obs[key], sub.low, sub.high, out=obs[key])
-    return obs
+            low, high = sub.low, sub.high
+            if low.size and (low == low.flat[0]).all():
+                low = low.dtype.type(low.flat[0])
+            if high.size and (high == high.flat[0]).all():
+                high = high.dtype.type(high.flat[0])
+            out.append((key, low, high))
+    _BOUNDS[id(space)] = (space, out)
+    return out
 
 
 __all__ = [
