@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from gymnasium.vector import AutoresetMode
 
 import simbench.env  # noqa: F401  (registers the ids)
 from simbench.env import ClosedLoopEnv
@@ -72,6 +73,8 @@ def test_make_vec_gives_the_batched_vector_env_and_checks_its_arguments():
     envs.close()
     with pytest.raises(ConfigError, match="num_envs"):
         ClosedLoopVectorEnv(0, SMALL)
+    with pytest.raises(ConfigError, match="autoreset_mode must be one of NextStep"):
+        ClosedLoopVectorEnv(1, SMALL, autoreset_mode="same_step")
     sync = gym.make_vec(
         "simbench/ClosedLoop-v0", num_envs=1, vectorization_mode="sync", config=SMALL
     )
@@ -140,3 +143,46 @@ def test_learned_models_get_one_forward_per_round_equal_to_a_lone_env(
     # The scenes are padded to each other's size: equal up to float32 rounding.
     assert max(worst.values()) < 1e-4, worst
     assert torch.get_num_threads() == 1
+
+
+def test_same_step_autoreset_keeps_the_final_observation_and_reset_mask_resets_only_those():
+    config = {**SMALL, "map_estimator": "observation"}
+    envs = ClosedLoopVectorEnv(2, config, autoreset_mode=AutoresetMode.SAME_STEP)
+    first, _ = envs.reset(seed=SEEDS)
+    actions = _actions(10)
+    lone = [_lone(config, seed, actions[:, i]) for i, seed in enumerate(SEEDS)]
+    ended = set()
+    for k, action in enumerate(actions):
+        obs, _, terminated, truncated, info = envs.step(action)
+        for i in np.flatnonzero(terminated | truncated):
+            assert info["_final_obs"][i] and info["final_info"]["_episode"][i]
+            if i not in ended:  # the first end: the lone env's observation of that step
+                for key, value in lone[i][k + 1].items():
+                    assert np.array_equal(info["final_obs"][i][key], value), (i, key)
+                assert not np.array_equal(obs["ego"][i], lone[i][k + 1]["ego"])  # a new one
+            ended.add(int(i))
+    assert ended == {0, 1}  # 1-s episodes: both ended within the 10 steps
+    # Reset env 1 alone, on its first seed again: env 0 keeps its observation.
+    before = obs["ego"][0].copy()
+    again, infos = envs.reset(seed=SEEDS, options={"reset_mask": np.array([False, True])})
+    assert np.array_equal(again["ego"][0], before)
+    assert np.array_equal(again["ego"][1], first["ego"][1])
+    assert infos["_time_s"].tolist() == [False, True]
+    with pytest.raises(ConfigError, match="reset_mask"):
+        envs.reset(options={"reset_mask": np.array([True])})
+    envs.close()
+
+
+def test_disabled_autoreset_refuses_to_step_an_ended_env():
+    envs = ClosedLoopVectorEnv(
+        1, {**SMALL, "episode_s": 0.2}, autoreset_mode=AutoresetMode.DISABLED
+    )
+    envs.reset(seed=0)
+    for _ in range(2):
+        *_, truncated, _ = envs.step(np.zeros((1, 2)))
+    assert truncated.all()
+    with pytest.raises(ConfigError, match=r"envs \[0\] have ended"):
+        envs.step(np.zeros((1, 2)))
+    envs.reset(seed=0)
+    envs.step(np.zeros((1, 2)))
+    envs.close()

@@ -129,11 +129,17 @@ class ClosedLoopVectorEnv(VectorEnv):
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        try:
+            self.autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            known = ", ".join(m.value for m in AutoresetMode)
+            raise ConfigError(
+                f"autoreset_mode must be one of {known}, got {autoreset_mode!r}"
+            ) from None
         # The served models and the spaces; this env never resets, so it starts no simulator.
         self._models = self.env_class(config)
         self.num_envs = num_envs
         self.copy = copy
-        self.autoreset_mode = AutoresetMode(autoreset_mode)
         self.metadata = {**self._models.metadata, "autoreset_mode": self.autoreset_mode}
         self.single_observation_space = self._models.observation_space
         self.single_action_space = self._models.action_space
