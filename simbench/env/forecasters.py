@@ -28,13 +28,16 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from simbench.errors import ConfigError
 from simbench.models.predictor.data import MapEstimate
 from simbench.registry import Registry
+
+if TYPE_CHECKING:  # torch is imported only by the predictor forecaster, when it is built
+    from simbench.models.predictor.inputs import PredictorInput
 
 CV_SCALE0 = 0.2  # metres
 CV_SCALE_RATE = 0.1  # metres per (m/s of speed · s of horizon)
@@ -239,7 +242,7 @@ class PredictorForecaster(Forecaster):
             forecasts.append(fc)
         return forecasts
 
-    def _input(self, history: AgentHistory, m: MapEstimate):
+    def _input(self, history: AgentHistory, m: MapEstimate) -> PredictorInput:
         """One scene's `PredictorInput` (batch of 1): the ego and the first agents up to the
         model's `max_agents`, the map with its low-rank rows cut or padded to the model's R."""
         torch = self._torch
@@ -277,7 +280,7 @@ class PredictorForecaster(Forecaster):
         )
 
 
-def stack_inputs(scenes: Sequence[Any]) -> Any:
+def stack_inputs(scenes: Sequence[PredictorInput]) -> PredictorInput:
     """One `PredictorInput` of the batch-of-1 `scenes`, each padded along dim 1 (agents or map
     elements) to the longest with zeros (False in the masks); the scene itself when alone."""
     import torch

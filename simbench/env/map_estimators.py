@@ -31,7 +31,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from simbench.perception.config import NoiseConfig
 from simbench.perception.observation import Observation
 from simbench.registry import Registry
 from simbench.roads.patch import BevRange, MapPatch
+
+if TYPE_CHECKING:  # torch is imported only by the mapper estimator, when it is built
+    from simbench.models.mapper.model import Proposals
 
 
 class MapEstimator(ABC):
@@ -284,7 +287,7 @@ class MapperMap(MapEstimator):
             for b, (_, _, rank) in enumerate(items)
         ]
 
-    def _proposals(self, observations: list[Observation]):
+    def _proposals(self, observations: list[Observation]) -> Proposals | None:
         """The observations as the mapper's query proposals, padded to the longest (None for a
         mapper without proposals)."""
         if not self.model.uses_proposals:
