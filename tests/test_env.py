@@ -282,10 +282,11 @@ def test_highway_backend_moves_the_ego_by_the_bicycle_model():
     env.close()
 
 
-def test_ppo_trains_on_the_flattened_env():
+def test_ppo_trains_on_the_flattened_env(tmp_path):
     sb3 = pytest.importorskip("stable_baselines3")
     import torch
     from gymnasium.wrappers import FlattenObservation
+    from stable_baselines3.common.logger import configure
 
     env = FlattenObservation(_make(map_estimator="oracle", episode_s=10.0))
     threads = torch.get_num_threads()
@@ -301,6 +302,7 @@ def test_ppo_trains_on_the_flattened_env():
             seed=0,
             device="cpu",
         )
+        model.set_logger(configure(str(tmp_path), []))  # else an SB3-<date> folder in /tmp
         model.learn(total_timesteps=2000)
     finally:
         torch.set_num_threads(threads)
