@@ -10,7 +10,7 @@ from gymnasium.vector import AutoresetMode
 
 import simbench.env  # noqa: F401  (registers the ids)
 from simbench.env import ClosedLoopEnv
-from simbench.env.errors import InvalidActionError
+from simbench.env.errors import EpisodeStateError, InvalidActionError
 from simbench.env.vector import ClosedLoopVectorEnv
 from simbench.errors import ConfigError, SimbenchError
 from tests.test_env_models import SMALL  # 1-s episodes, small spaces
@@ -181,7 +181,7 @@ def test_disabled_autoreset_refuses_to_step_an_ended_env():
     for _ in range(2):
         *_, truncated, _ = envs.step(np.zeros((1, 2)))
     assert truncated.all()
-    with pytest.raises(ConfigError, match=r"envs \[0\] have ended"):
+    with pytest.raises(EpisodeStateError, match=r"envs \[0\] have ended"):
         envs.step(np.zeros((1, 2)))
     envs.reset(seed=0)
     envs.step(np.zeros((1, 2)))

@@ -43,7 +43,7 @@ from gymnasium.vector.utils import (
 )
 
 from simbench.env.env import ClosedLoopEnv, HighwayClosedLoopEnv, SumoClosedLoopEnv
-from simbench.env.errors import InvalidActionError
+from simbench.env.errors import EpisodeStateError, InvalidActionError
 from simbench.env.requests import ForecastRequest, MapRequest, Request, serve_batch
 from simbench.errors import ConfigError, SimbenchError
 
@@ -204,7 +204,7 @@ class ClosedLoopVectorEnv(VectorEnv):
             )
         reset_now = self._autoreset_envs.copy()
         if self.autoreset_mode == AutoresetMode.DISABLED and reset_now.any():
-            raise ConfigError(
+            raise EpisodeStateError(
                 f"envs {np.flatnonzero(reset_now).tolist()} have ended: reset them first "
                 "(autoreset_mode is disabled)"
             )
