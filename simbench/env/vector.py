@@ -28,6 +28,7 @@ not absorb) closes the vector env and is raised here with the env's index.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 from copy import deepcopy
 from typing import Any, ClassVar
@@ -97,7 +98,7 @@ def _worker(
                 write_to_shared_memory(env.observation_space, index, obs, shared)
                 conn.send(("done", tuple(rest)))
     except (KeyboardInterrupt, EOFError):
-        pass
+        return  # interrupted, or the parent went away: close quietly (finally)
     except Exception as exc:  # reported to the parent, which closes the vector env
         try:
             conn.send(("error", exc))
@@ -240,10 +241,8 @@ class ClosedLoopVectorEnv(VectorEnv):
             return
         self._closed = True
         for conn in self._conns:
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):  # a worker already gone
                 conn.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
         for process in self._processes:
             process.join(timeout=10.0)
             if process.is_alive():
