@@ -22,7 +22,9 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   envs; CPU time is this process's plus the workers' (read from /proc), so the ``cpu_`` rate is
   per core; the wall rate uses both cores. The baseline in the same run, ``..._lone{B}``: the
   same B episodes (seeds seed … seed + B − 1) one after the other in one env, per CPU second;
-  ``..._vector_over_lone`` the ratio of the two CPU rates;
+  ``..._vector_over_lone`` the ratio of the two CPU rates, the two taking turns over
+  ``--rounds`` rounds (this machine's speed drifts within minutes; ``..._per_round`` gives
+  each round's ratio);
 - ``sim_only_sim_s_per_s``: the SUMO backend alone (ego moved by the bicycle model with a
   fixed action, libsumo traffic, every vehicle's state read back each 0.1 s step);
 - ``highway_v0_sim_s_per_s``: highway-env's own ``highway-v0`` at its default 15 Hz
@@ -40,7 +42,7 @@ map_estimate, forecaster, safety_metrics and planner, wrapped on the env instanc
 is the rest of the step (observation assembly, lane matching, the bicycle model).
 
     python benchmarks/env.py [--seconds 60] [--seed 0] [--predictor RUN] [--mapper RUN]
-        [--loop-predictor RUN] [--num-envs 8]
+        [--loop-predictor RUN] [--num-envs 8] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -203,6 +205,32 @@ def vector_pipeline(seconds: float, seed: int, extra: dict, num_envs: int) -> tu
     return simulated / clock.wall, simulated / (clock.cpu + workers)
 
 
+def vector_against_lone(
+    args: argparse.Namespace, change: dict
+) -> tuple[float, float, float, list[float]]:
+    """(vector wall rate, vector CPU rate, lone CPU rate, per-round CPU ratios) over
+    `args.rounds` rounds, vector and lone taking turns (which goes first alternates): this
+    machine's speed drifts within minutes, so back-to-back blocks would read the drift."""
+    simulated = args.num_envs * args.seconds
+    seeds = range(args.seed, args.seed + args.num_envs)
+    vec_wall = vec_cpu = lone_cpu = 0.0
+    ratios = []
+    for r in range(args.rounds):
+        cost = {}
+        for kind in ("vector", "lone") if r % 2 == 0 else ("lone", "vector"):
+            if kind == "vector":
+                wall, cpu = vector_pipeline(args.seconds, args.seed, change, args.num_envs)
+                vec_wall += simulated / wall
+                cost[kind] = simulated / cpu
+            else:
+                cost[kind] = sum(args.seconds / pipeline(args.seconds, s, change)[1] for s in seeds)
+        vec_cpu += cost["vector"]
+        lone_cpu += cost["lone"]
+        ratios.append(cost["lone"] / cost["vector"])
+    total = args.rounds * simulated
+    return total / vec_wall, total / vec_cpu, total / lone_cpu, ratios
+
+
 def sim_only(seconds: float, seed: int) -> tuple[float, float, float]:
     """(sim s per wall s, per CPU s, mean vehicles) of the SUMO backend stepping the ego."""
     env = gym.make("simbench/ClosedLoop-v0", config={**CONFIG, "episode_s": seconds}).unwrapped
@@ -274,6 +302,9 @@ def main() -> None:
         help="the trained predictor run driven with the mapper",
     )
     parser.add_argument("--num-envs", type=int, default=8, help="envs of the vector env runs")
+    parser.add_argument(
+        "--rounds", type=int, default=2, help="turns of vector env and lone episodes"
+    )
     args = parser.parse_args()
     import torch
 
@@ -302,14 +333,12 @@ def main() -> None:
             ("pipeline_map_update_0p5", slow_map),
             ("pipeline_mapper_predictor_map_update_0p5", {**mapper, **slow_map}),
         ):
-            wall, cpu = vector_pipeline(args.seconds, args.seed, change, args.num_envs)
-            seeds = range(args.seed, args.seed + args.num_envs)
-            lone_cpu_s = sum(args.seconds / pipeline(args.seconds, s, change)[1] for s in seeds)
-            lone = args.num_envs * args.seconds / lone_cpu_s
+            wall, cpu, lone, ratios = vector_against_lone(args, change)
             more[f"{key}_vector{args.num_envs}_sim_s_per_s"] = round(wall, 3)
             more[f"cpu_{key}_vector{args.num_envs}_sim_s_per_s"] = round(cpu, 3)
             more[f"cpu_{key}_lone{args.num_envs}_sim_s_per_s"] = round(lone, 3)
             more[f"cpu_{key}_vector_over_lone"] = round(cpu / lone, 3)
+            more[f"cpu_{key}_vector_over_lone_per_round"] = [round(r, 3) for r in ratios]
     out = {
         "pipeline_sim_s_per_s": round(pipe, 3),
         "sim_only_sim_s_per_s": round(sim, 2),
