@@ -273,21 +273,9 @@ def highway_v0(vehicles: int, seconds: float, seed: int) -> tuple[float, float]:
 
 def untrained_predictor(root: Path) -> Path:
     """A predictor run directory with the default config and random weights."""
-    import torch
-    from safetensors.torch import save_file
+    from simbench.train.predictor import PredictorRunConfig, write_untrained_run
 
-    from simbench.config import to_dict
-    from simbench.io import atomic_write_json
-    from simbench.models.predictor.model import HiVTPredictor
-    from simbench.train.predictor import PredictorRunConfig
-
-    cfg = PredictorRunConfig()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = HiVTPredictor(cfg.model)
-    save_file(model.state_dict(), str(root / "model.safetensors"))
-    atomic_write_json(root / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
-    return root
+    return write_untrained_run(PredictorRunConfig(), root)
 
 
 def main() -> None:

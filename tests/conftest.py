@@ -2,15 +2,11 @@
 
 import pytest
 import torch
-from safetensors.torch import save_file
 
-from simbench.config import to_dict
-from simbench.io import atomic_write_json
 from simbench.models.mapper.config import mapper_config_from_dict
 from simbench.models.predictor.config import PredictorConfig
-from simbench.models.predictor.model import HiVTPredictor
 from simbench.train.mapper import RunSpec, build_mapper, write_final
-from simbench.train.predictor import PredictorRunConfig
+from simbench.train.predictor import PredictorRunConfig, write_untrained_run
 
 
 @pytest.fixture
@@ -58,10 +54,4 @@ def predictor_run(tmp_path_factory):
             map_embed_dim=16,
         )
     )
-    out = tmp_path_factory.mktemp("predictor")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = HiVTPredictor(cfg.model)
-    save_file(model.state_dict(), str(out / "model.safetensors"))
-    atomic_write_json(out / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
-    return out
+    return write_untrained_run(cfg, tmp_path_factory.mktemp("predictor"))

@@ -230,22 +230,15 @@ def test_env_forecaster_feeds_anchors_and_invariant_features(tmp_path, monkeypat
     """A segment predictor with anchors and invariant features drives the env's forecaster on
     the observation with its LRPD covariance, and reads both."""
     import gymnasium as gym
-    from safetensors.torch import save_file
 
     import simbench.env  # noqa: F401
-    from simbench.config import to_dict
     from simbench.env.forecasters import PredictorForecaster
-    from simbench.io import atomic_write_json
-    from simbench.train.predictor import PredictorRunConfig
+    from simbench.train.predictor import PredictorRunConfig, write_untrained_run
     from tests.test_env_models import SMALL
 
     model_cfg = _segments(map_uncertainty="invariant", lane_anchor=True, num_modes=2)
     cfg = PredictorRunConfig(model=model_cfg)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = HiVTPredictor(cfg.model)
-    save_file(model.state_dict(), str(tmp_path / "model.safetensors"))
-    atomic_write_json(tmp_path / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
+    write_untrained_run(cfg, tmp_path)
     seen: dict[str, object] = {}
     original = PredictorForecaster._extras
 

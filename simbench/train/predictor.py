@@ -309,6 +309,20 @@ def _recorded_sha256(run: Path) -> str | None:
     return value if isinstance(value, str) else None
 
 
+def write_untrained_run(cfg: PredictorRunConfig, out: str | Path, seed: int = 0) -> Path:
+    """A predictor run directory `out` with `cfg` and randomly initialised weights (torch seed
+    `seed`, the global generator left as it was): for throughput benchmarks and tests, which
+    need a loadable run but not a trained one."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = HiVTPredictor(cfg.model)
+    atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
+    atomic_write_json(out / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
+    return out
+
+
 def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, dict[str, Any]]:
     """The trained model of run directory `run` (in eval mode), its config and run record."""
     run = Path(run)
