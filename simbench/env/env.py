@@ -61,6 +61,7 @@ from simbench.env.spaces import (
     action_space,
     clip_observation,
     empty_observation,
+    float_bounds,
     observation_space,
 )
 from simbench.errors import ConfigError
@@ -123,6 +124,7 @@ class ClosedLoopEnv(gym.Env):
         self._estimator = self._make_estimator()
         self._forecaster = self._make_forecaster()
         self.observation_space = observation_space(cfg, self.num_points)
+        self._bounds = float_bounds(self.observation_space)
         self.action_space = action_space(cfg)
         self._low = self.action_space.low.astype(np.float64)
         self._high = self.action_space.high.astype(np.float64)
@@ -370,7 +372,7 @@ class ClosedLoopEnv(gym.Env):
         obs["route"][:] = waypoint
         s_ego, _ = self._route.locate(pose[:2])
         observe_signals(obs, self._route.signals, s_ego, self._links, frame.signals, pose)
-        clip_observation(obs, self.observation_space)
+        clip_observation(obs, self._bounds)
         world = ego_to_world(forecast.loc, pose) if len(ids) else forecast.loc
         return obs, ForecastRecord(ids=ids, loc=world)
 

@@ -106,24 +106,13 @@ def empty_observation(space: spaces.Dict) -> dict[str, np.ndarray]:
     return {key: np.zeros(s.shape, s.dtype) for key, s in space.spaces.items()}
 
 
-def clip_observation(obs: dict[str, np.ndarray], space: spaces.Dict) -> dict[str, np.ndarray]:
-    """Clip the Box entries of `obs` into their bounds, in place (float32 rounding and
-    far-off values must not leave the space)."""
-    for key, low, high in _float_bounds(space):
-        np.clip(obs[key], low, high, out=obs[key])
-    return obs
+Bounds = list[tuple[str, Any, Any]]
 
 
-_BOUNDS: dict[int, tuple[spaces.Dict, list]] = {}
-
-
-def _float_bounds(space: spaces.Dict) -> list[tuple[str, Any, Any]]:
+def float_bounds(space: spaces.Dict) -> Bounds:
     """(key, low, high) of the float32 Boxes of `space`, a bound that is the same everywhere
     as one float32 scalar (clipping against a scalar is several times faster than against an
-    array of the observation's size; the result is the same). Cached per space."""
-    cached = _BOUNDS.get(id(space))
-    if cached is not None and cached[0] is space:
-        return cached[1]
+    array of the observation's size; the result is the same). The env computes them once."""
     out = []
     for key, sub in space.spaces.items():
         if isinstance(sub, spaces.Box) and sub.dtype == np.float32:
@@ -133,8 +122,15 @@ def _float_bounds(space: spaces.Dict) -> list[tuple[str, Any, Any]]:
             if high.size and (high == high.flat[0]).all():
                 high = high.dtype.type(high.flat[0])
             out.append((key, low, high))
-    _BOUNDS[id(space)] = (space, out)
     return out
+
+
+def clip_observation(obs: dict[str, np.ndarray], bounds: Bounds) -> dict[str, np.ndarray]:
+    """Clip the entries of `obs` named in `bounds` (`float_bounds` of its space) into them, in
+    place (float32 rounding and far-off values must not leave the space)."""
+    for key, low, high in bounds:
+        np.clip(obs[key], low, high, out=obs[key])
+    return obs
 
 
 __all__ = [
@@ -144,5 +140,6 @@ __all__ = [
     "action_space",
     "clip_observation",
     "empty_observation",
+    "float_bounds",
     "observation_space",
 ]
