@@ -205,6 +205,47 @@ def test_lane_anchor_follows_the_lane_at_the_agent_speed():
     assert lane_anchor(lines, np.array([0, 2]), np.array([1.0, 0.0]), 0.0, 10.0, 30) is None
 
 
+def test_lane_anchor_takes_the_aligned_branch_and_batches_agree():
+    from simbench.models.predictor.anchors import batch_anchors, lane_anchor
+
+    s = np.linspace(0.0, 20.0, 11)
+    u = np.linspace(0.0, 20.0, 11)
+    lines = np.stack(
+        [
+            np.stack([s, np.zeros_like(s)], -1),  # the lane, ending at x = 20
+            np.stack([20.0 + u * np.cos(1.2), u * np.sin(1.2)], -1),  # a branch turning 69°
+            np.stack([20.0 + u * np.cos(-0.2), u * np.sin(-0.2)], -1),  # one bearing 11° right
+            np.stack([20.0 + u, 3.0 + 0 * u], -1)[::-1],  # a reversed line 3 m off the end
+        ]
+    )
+    classes = np.full(4, 3)
+    path = lane_anchor(lines, classes, np.array([2.0, 0.2]), 0.0, 10.0, 30)
+    assert path is not None
+    # 3 s at 10 m/s: 18 m on the lane, then 12 m on the branch bearing right (within 45°)
+    np.testing.assert_allclose(
+        path[-1], [20.0 + 12.0 * np.cos(-0.2), 12.0 * np.sin(-0.2)], atol=1e-6
+    )
+    # a repeated point changes nothing
+    dup = lines.copy()
+    dup[0, 5] = dup[0, 4]
+    np.testing.assert_allclose(
+        lane_anchor(dup, classes, np.array([2.0, 0.2]), 0.0, 10.0, 30), path, atol=1e-9
+    )
+    # the batch of agents gives each agent its own anchor; an invalid agent gets none
+    history = np.zeros((3, 10, 2), np.float32)
+    history[:, :, 0] = np.arange(10) * 0.5 - 2.5 + np.array([[2.0], [5.0], [0.0]])
+    history[2, :, 1] = 30.0  # far from every lane
+    valid = np.ones((3, 10), bool)
+    heading = np.zeros(3, np.float32)
+    out, ok = batch_anchors(history, valid, heading, lines, classes, 30)
+    np.testing.assert_array_equal(ok, [True, True, False])
+    for i in range(2):
+        want = lane_anchor(lines, classes, history[i, -1], 0.0, 5.0, 30)
+        np.testing.assert_array_equal(out[i], want.astype(np.float32))
+    valid[1, -1] = False
+    assert not batch_anchors(history, valid, heading, lines, classes, 30)[1][1]
+
+
 def test_anchored_model_is_invariant_and_follows_its_anchor():
     torch.manual_seed(0)
     model = HiVTPredictor(_segments(lane_anchor=True, map_uncertainty="none")).double().eval()

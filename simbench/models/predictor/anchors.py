@@ -14,7 +14,10 @@ followed in the direction closer to the agent's heading.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from simbench.roads.types import MapClass
 
@@ -24,61 +27,6 @@ JOIN_M = 2.5  # a successor starts within this of the end of the current line
 ANGLE_COST_M = 3.0  # metres per radian of heading error when choosing lines
 DT_S = 0.1  # the anchor's time step
 MAX_LINKS = 4  # successors followed at most
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-def _best_starts(lines: np.ndarray, p: np.ndarray, heading: np.ndarray) -> list:
-    """Per agent, (element, segment, fraction, reversed) of the best projection of its
-    position `p` (A, 2) with `heading` (A,) on `lines` (L, N, 2), or None when no line is near
-    enough and aligned: all agents against all segments at once, (A, L, N-1)."""
-    a, b = lines[:, :-1], lines[:, 1:]
-    d = b - a
-    dd = np.maximum((d * d).sum(-1), 1e-12)  # (L, N-1)
-    rel = p[:, None, None] - a[None]  # (A, L, N-1, 2)
-    t = np.clip((rel * d).sum(-1) / dd, 0.0, 1.0)
-    dist = np.linalg.norm(a + t[..., None] * d - p[:, None, None], axis=-1)
-    err = _wrap(np.arctan2(d[..., 1], d[..., 0]) - heading[:, None, None])
-    rev = np.abs(err) > np.pi / 2
-    err = np.where(rev, _wrap(err + np.pi), err)
-    ok = (dist < MAX_OFFSET_M) & (np.abs(err) < MAX_ANGLE) & (dd > 1e-6)
-    cost = np.where(ok, dist + ANGLE_COST_M * np.abs(err), np.inf).reshape(len(p), -1)
-    best = cost.argmin(1)
-    out = []
-    for i, k in enumerate(best):
-        if not ok[i].any():
-            out.append(None)
-            continue
-        e, j = np.unravel_index(int(k), ok.shape[1:])
-        out.append((int(e), int(j), float(t[i, e, j]), bool(rev[i, e, j])))
-    return out
-
-
-class _Ends:
-    """Both ends of every line, for finding successors: the first point and the direction of
-    the first segment of each line followed forwards (column 0) and backwards (column 1)."""
-
-    def __init__(self, lines: np.ndarray) -> None:
-        n = lines.shape[1]
-        self.start = np.stack([lines[:, 0], lines[:, -1]], 1)  # (L, 2, 2)
-        second = np.stack([lines[:, min(1, n - 1)], lines[:, n - 1 - min(1, n - 1)]], 1)
-        step = second - self.start
-        self.angle = np.arctan2(step[..., 1], step[..., 0])  # (L, 2)
-
-    def successor(self, end: np.ndarray, direction: float, used: set[int]):
-        """(element, reversed) of the line that continues from `end` best aligned with
-        `direction`, or None; ties go to the lower element, forwards first."""
-        gap = np.linalg.norm(self.start - end, axis=-1)
-        err = np.abs(_wrap(self.angle - direction))
-        ok = (gap <= JOIN_M) & (err < MAX_ANGLE)
-        ok[list(used)] = False
-        if not ok.any():
-            return None
-        cost = np.where(ok, gap + ANGLE_COST_M * err, np.inf)
-        e, o = np.unravel_index(int(np.argmin(cost)), ok.shape)
-        return int(e), bool(o)
 
 
 def _centerlines(points: np.ndarray, classes: np.ndarray) -> np.ndarray | None:
@@ -104,53 +52,16 @@ def lane_anchor(
     lines = _centerlines(points, classes)
     if lines is None:
         return None
-    origin = np.asarray(origin, np.float64)[None]
-    start = _best_starts(lines, origin, np.array([float(heading)]))[0]
-    return _follow(lines, _Ends(lines), start, speed, steps, dt, max_links)
-
-
-def _follow(
-    lines: np.ndarray,
-    ends: _Ends,
-    start: tuple | None,
-    speed: float,
-    steps: int,
-    dt: float,
-    max_links: int,
-) -> np.ndarray | None:
-    """The anchor (steps, 2) from `start` (see `_best_starts`) along `lines` and up to
-    `max_links` successors."""
-    if start is None:
-        return None
-    e, j, t, rev = start
-    line = lines[e][::-1] if rev else lines[e]
-    if rev:  # segment j of the reversed line is segment N-2-j of the original, t -> 1 - t
-        j, t = len(line) - 2 - j, 1.0 - t
-    first = line[j] + t * (line[j + 1] - line[j])
-    path = [first[None], line[j + 1 :]]
-    used = {e}
-    for _ in range(max_links):
-        end, prev = path[-1][-1], (path[-1][-2] if len(path[-1]) > 1 else path[-2][-1])
-        step = end - prev
-        nxt = ends.successor(end, float(np.arctan2(step[1], step[0])), used)
-        if nxt is None:
-            break
-        used.add(nxt[0])
-        path.append((lines[nxt[0]][::-1] if nxt[1] else lines[nxt[0]])[1:])
-    path = np.concatenate(path)
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=-1)
-    keep = np.concatenate([[True], seg > 1e-6])
-    path = path[keep]
-    if len(path) < 2:
-        return None
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
-    want = max(float(speed), 0.0) * dt * np.arange(1, steps + 1)
-    # beyond the end of the mapped lane: straight on along its last direction
-    tail = path[-1] - path[-2]
-    tail = tail / max(float(np.linalg.norm(tail)), 1e-9)
-    x = np.interp(want, s, path[:, 0]) + np.maximum(want - s[-1], 0.0) * tail[0]
-    y = np.interp(want, s, path[:, 1]) + np.maximum(want - s[-1], 0.0) * tail[1]
-    return np.stack([x, y], -1)
+    path, found = _anchor_kernel(
+        lines,
+        np.asarray(origin, np.float64).reshape(1, 2),
+        np.array([float(heading)]),
+        np.array([float(speed)]),
+        steps,
+        dt,
+        max_links,
+    )
+    return path[0] if found[0] else None
 
 
 def current_speed(history: np.ndarray, valid: np.ndarray, dt: float = 0.1, window: int = 5):
@@ -171,20 +82,151 @@ def batch_anchors(
     steps: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Anchors of the A agents of one keyframe: (A, steps, 2) float32 scene frame and (A,)
-    bool; agents without a valid current state or a lane get none."""
+    bool; agents without a valid current state or a lane get none. The same anchors as
+    `lane_anchor` agent by agent, in one compiled pass (`_anchor_kernel`): the closed loop
+    asks for them every 0.1 s."""
     a = len(heading)
-    out = np.zeros((a, steps, 2), np.float32)
-    ok = np.zeros(a, bool)
     lines = _centerlines(points, classes)
     live = np.flatnonzero(history_valid[:, -1])
     if lines is None or len(live) == 0:
-        return out, ok
-    ends = _Ends(lines)
-    origins = history[live, -1].astype(np.float64)
-    starts = _best_starts(lines, origins, heading[live].astype(np.float64))
-    for i, start in zip(live, starts, strict=True):
-        speed = current_speed(history[i], history_valid[i])
-        path = _follow(lines, ends, start, speed, steps, DT_S, MAX_LINKS)
-        if path is not None:
-            out[i], ok[i] = path, True
+        return np.zeros((a, steps, 2), np.float32), np.zeros(a, bool)
+    speeds = np.array([current_speed(history[i], history_valid[i]) for i in live])
+    path, found = _anchor_kernel(
+        np.ascontiguousarray(lines),
+        np.ascontiguousarray(history[live, -1], np.float64),
+        np.ascontiguousarray(heading[live], np.float64),
+        speeds,
+        steps,
+        DT_S,
+        MAX_LINKS,
+    )
+    out = np.zeros((a, steps, 2), np.float32)
+    ok = np.zeros(a, bool)
+    out[live[found]] = path[found]
+    ok[live] = found
     return out, ok
+
+
+@njit(cache=True)
+def _anchor_kernel(
+    lines: np.ndarray,
+    origins: np.ndarray,
+    headings: np.ndarray,
+    speeds: np.ndarray,
+    steps: int,
+    dt: float,
+    max_links: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Anchors (A, steps, 2) of agents at `origins` (A, 2) with `headings` and `speeds` (A,)
+    on centerlines (L, N, 2), and whether each has one (A,).
+
+    Per agent: the best projection on any segment (distance + `ANGLE_COST_M` · heading error,
+    within `MAX_OFFSET_M` and `MAX_ANGLE`, each line followed in the direction nearer the
+    heading); from there along the line and up to `max_links` successors (a line not yet used
+    whose start, either end, lies within `JOIN_M` of the path's end and turns by less than
+    `MAX_ANGLE`, the cheapest by gap + `ANGLE_COST_M` · turn; ties to the lower element,
+    forwards first); repeated points dropped; sampled every `dt` at the agent's speed and
+    continued straight along the last segment beyond the end."""
+    n_lines, n = lines.shape[0], lines.shape[1]
+    pi = np.pi
+    out = np.zeros((len(origins), steps, 2))
+    found = np.zeros(len(origins), np.bool_)
+    # both ends of every line (`_Ends`): start point and first-segment angle per orientation
+    second = min(1, n - 1)
+    start = np.empty((n_lines, 2, 2))
+    angle = np.empty((n_lines, 2))
+    for e in range(n_lines):
+        for o in range(2):
+            i0, i1 = (0, second) if o == 0 else (n - 1, n - 1 - second)
+            start[e, o, 0], start[e, o, 1] = lines[e, i0, 0], lines[e, i0, 1]
+            angle[e, o] = math.atan2(
+                lines[e, i1, 1] - start[e, o, 1], lines[e, i1, 0] - start[e, o, 0]
+            )
+    path = np.empty((n * (max_links + 1) + 1, 2))
+    for q in range(len(origins)):
+        px, py, heading = origins[q, 0], origins[q, 1], headings[q]
+        best, best_e, best_j, best_t, best_rev = np.inf, -1, 0, 0.0, False
+        for e in range(n_lines):
+            for j in range(n - 1):
+                ax, ay = lines[e, j, 0], lines[e, j, 1]
+                dx, dy = lines[e, j + 1, 0] - ax, lines[e, j + 1, 1] - ay
+                dd = max(dx * dx + dy * dy, 1e-12)
+                t = min(max(((px - ax) * dx + (py - ay) * dy) / dd, 0.0), 1.0)
+                qx, qy = ax + t * dx - px, ay + t * dy - py
+                dist = math.sqrt(qx * qx + qy * qy)
+                err = (math.atan2(dy, dx) - heading + pi) % (2 * pi) - pi
+                rev = abs(err) > pi / 2
+                if rev:
+                    err = (err + pi + pi) % (2 * pi) - pi
+                if dist < MAX_OFFSET_M and abs(err) < MAX_ANGLE and dd > 1e-6:
+                    cost = dist + ANGLE_COST_M * abs(err)
+                    if cost < best:
+                        best, best_e, best_j, best_t, best_rev = cost, e, j, t, rev
+        if best_e < 0:
+            continue
+        # `_follow`: the path from the projection along the line and its successors
+        e, j, t = best_e, best_j, best_t
+        if best_rev:
+            j, t = n - 2 - j, 1.0 - t
+        count = 0
+        for k in range(j, n):
+            src = k if not best_rev else n - 1 - k
+            if k == j:
+                nxt = j + 1 if not best_rev else n - 2 - j
+                sx, sy = lines[e, src, 0], lines[e, src, 1]
+                path[0, 0] = sx + t * (lines[e, nxt, 0] - sx)
+                path[0, 1] = sy + t * (lines[e, nxt, 1] - sy)
+            else:
+                path[count, 0], path[count, 1] = lines[e, src, 0], lines[e, src, 1]
+            count += 1
+        used = np.zeros(n_lines, np.bool_)
+        used[e] = True
+        for _ in range(max_links):
+            ex, ey = path[count - 1, 0], path[count - 1, 1]
+            direction = math.atan2(ey - path[count - 2, 1], ex - path[count - 2, 0])
+            cheapest, ce, co = np.inf, -1, 0
+            for f in range(n_lines):
+                if used[f]:
+                    continue
+                for o in range(2):
+                    gx, gy = start[f, o, 0] - ex, start[f, o, 1] - ey
+                    gap = math.sqrt(gx * gx + gy * gy)
+                    err = abs((angle[f, o] - direction + pi) % (2 * pi) - pi)
+                    if gap <= JOIN_M and err < MAX_ANGLE:
+                        cost = gap + ANGLE_COST_M * err
+                        if cost < cheapest:
+                            cheapest, ce, co = cost, f, o
+            if ce < 0:
+                break
+            used[ce] = True
+            for k in range(1, n):
+                src = k if co == 0 else n - 1 - k
+                path[count, 0], path[count, 1] = lines[ce, src, 0], lines[ce, src, 1]
+                count += 1
+        # drop repeated points (a point within 1e-6 m of the one before it)
+        kept = np.empty((count, 2))
+        kept[0] = path[0]
+        m = 1
+        for k in range(1, count):
+            dx, dy = path[k, 0] - path[k - 1, 0], path[k, 1] - path[k - 1, 1]
+            if math.sqrt(dx * dx + dy * dy) > 1e-6:
+                kept[m] = path[k]
+                m += 1
+        if m < 2:
+            continue
+        s = np.zeros(m)
+        for k in range(1, m):
+            dx, dy = kept[k, 0] - kept[k - 1, 0], kept[k, 1] - kept[k - 1, 1]
+            s[k] = s[k - 1] + math.sqrt(dx * dx + dy * dy)
+        tx, ty = kept[m - 1, 0] - kept[m - 2, 0], kept[m - 1, 1] - kept[m - 2, 1]
+        norm = max(math.sqrt(tx * tx + ty * ty), 1e-9)
+        tx, ty = tx / norm, ty / norm
+        want = max(speeds[q], 0.0) * dt * np.arange(1, steps + 1)
+        xs = np.interp(want, s, kept[:m, 0])
+        ys = np.interp(want, s, kept[:m, 1])
+        for k in range(steps):
+            beyond = max(want[k] - s[m - 1], 0.0)
+            out[q, k, 0] = xs[k] + beyond * tx
+            out[q, k, 1] = ys[k] + beyond * ty
+        found[q] = True
+    return out, found

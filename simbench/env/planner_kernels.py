@@ -1,0 +1,237 @@
+"""Compiled inner loops of the planner's risks (`simbench.env.planner_risk`).
+
+The risks are small arrays — 25 candidates × 30 steps × a few dozen (agent, mode) pairs or
+(disc, segment) pairs — so numpy spends its time on per-call overhead and (…, 3, 3, 2)
+temporaries, not on arithmetic: 2.7 of the planner's 3.2 ms per decision went to the two
+risks. These loops do the same arithmetic, in the same order and precision, in one pass
+(numba, compiled once and cached on disk next to this module).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+DISC_OFFSETS = (-1.0 / 3.0, 0.0, 1.0 / 3.0)  # the covering discs along the axis, × length
+
+
+@njit(cache=True)
+def unit_directions(paths: np.ndarray) -> np.ndarray:
+    """Unit heading (N, T, 2) along paths (N, T, 2) from the previous point (the first from
+    the second step), (1, 0) where the path stands still (`planner_risk._directions`)."""
+    n, t = paths.shape[0], paths.shape[1]
+    out = np.empty((n, t, 2))
+    for i in range(n):
+        for j in range(t):
+            k = j if j > 0 else 1
+            if t < 2:
+                out[i, j, 0], out[i, j, 1] = 1.0, 0.0
+                continue
+            dx = paths[i, k, 0] - paths[i, k - 1, 0]
+            dy = paths[i, k, 1] - paths[i, k - 1, 1]
+            norm = math.sqrt(dx * dx + dy * dy)
+            if norm > 1e-6:
+                scale = max(norm, 1e-12)
+                out[i, j, 0], out[i, j, 1] = dx / scale, dy / scale
+            else:
+                out[i, j, 0], out[i, j, 1] = 1.0, 0.0
+    return out
+
+
+@njit(cache=True)
+def discs(paths: np.ndarray, directions: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Three disc centres (N, T, 3, 2) at −L/3, 0, +L/3 along `directions` (N, T, 2), L
+    (N, T) (`planner_risk._discs`)."""
+    n, t = paths.shape[0], paths.shape[1]
+    out = np.empty((n, t, 3, 2))
+    for i in range(n):
+        for j in range(t):
+            for m in range(3):
+                off = DISC_OFFSETS[m]
+                for q in range(2):
+                    out[i, j, m, q] = paths[i, j, q] + off * (length[i, j] * directions[i, j, q])
+    return out
+
+
+@njit(cache=True)
+def near_agents(
+    paths: np.ndarray, loc: np.ndarray, scale: np.ndarray, size: np.ndarray, length: float
+) -> np.ndarray:
+    """Whether each agent (A,) comes within 10 Laplace scales plus both lengths of any
+    candidate at the same time: paths (C, T, 2), loc / scale (A, K, T, 2), size (A, 2)."""
+    agents, modes, t = loc.shape[0], loc.shape[1], paths.shape[1]
+    out = np.zeros(agents, np.bool_)
+    for a in range(agents):
+        for k in range(modes):
+            for j in range(t):
+                sx, sy = scale[a, k, j, 0], scale[a, k, j, 1]
+                slack = 10.0 * math.sqrt(sx * sx + sy * sy)
+                for i in range(paths.shape[0]):
+                    dx = paths[i, j, 0] - loc[a, k, j, 0]
+                    dy = paths[i, j, 1] - loc[a, k, j, 1]
+                    if math.sqrt(dx * dx + dy * dy) - slack - length - size[a, 0] < 0.0:
+                        out[a] = True
+                        break
+                if out[a]:
+                    break
+            if out[a]:
+                break
+    return out
+
+
+@njit(cache=True)
+def overlap_risk(
+    ego: np.ndarray,
+    paths: np.ndarray,
+    other: np.ndarray,
+    loc: np.ndarray,
+    scale: np.ndarray,
+    prob: np.ndarray,
+    radius: np.ndarray,
+    ego_radius: float,
+    margin: float,
+) -> np.ndarray:
+    """Collision risk (C,) = max over t of Σ_pairs prob · p(overlap) for ego discs (C, T, 3, 2)
+    at `paths` (C, T, 2) against the (agent, mode) pairs' discs (P, T, 3, 2) at `loc` (P, T, 2)
+    with Laplace `scale` (P, T, 2), probability `prob` (P,) and disc radius `radius` (P,)."""
+    c, t = paths.shape[0], paths.shape[1]
+    pairs = loc.shape[0]
+    risk = np.zeros((c, t))
+    for i in range(c):
+        for p in range(pairs):
+            for j in range(t):
+                d2 = np.inf
+                for m in range(3):
+                    ex, ey = ego[i, j, m, 0], ego[i, j, m, 1]
+                    for q in range(3):
+                        dx = ex - other[p, j, q, 0]
+                        dy = ey - other[p, j, q, 1]
+                        v = dx * dx + dy * dy
+                        if v < d2:
+                            d2 = v
+                gap = math.sqrt(d2) - ego_radius - radius[p] - margin
+                if gap <= 0.0:
+                    value = 1.0 - gap
+                else:
+                    cx = paths[i, j, 0] - loc[p, j, 0]
+                    cy = paths[i, j, 1] - loc[p, j, 1]
+                    norm = max(math.sqrt(cx * cx + cy * cy), 1e-6)
+                    bx = cx / norm * scale[p, j, 0]
+                    by = cy / norm * scale[p, j, 1]
+                    b = math.sqrt(bx * bx + by * by) + 1e-3
+                    value = math.exp(-gap / b)
+                risk[i, j] += value * prob[p]
+    out = np.empty(c)
+    for i in range(c):
+        out[i] = risk[i].max() if t else 0.0
+    return out
+
+
+@njit(cache=True)
+def _segment_distance_sq32(
+    px: np.float32,
+    py: np.float32,
+    ax: np.float32,
+    ay: np.float32,
+    bx: np.float32,
+    by: np.float32,
+) -> np.float32:
+    """Squared distance from a point to a segment in float32 (`planner_risk.
+    _segment_distance_sq`, the same operations)."""
+    dx, dy = bx - ax, by - ay
+    px, py = px - ax, py - ay
+    t = (px * dx + py * dy) / max(dx * dx + dy * dy, np.float32(1e-12))
+    t = min(max(t, np.float32(0.0)), np.float32(1.0))
+    px = px - t * dx
+    py = py - t * dy
+    return px * px + py * py
+
+
+@njit(cache=True)
+def near_pairs(
+    discs: np.ndarray, mean: np.ndarray, seg_reach: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (disc, segment) pairs closer than the segment's reach: disc indices (ascending),
+    boundary and point indices of the segment, for discs (P, 2), boundaries' mean (B, N, 2)
+    and reach (B, N−1). Segments out of reach of the discs' bounding box are dropped before
+    any exact distance is taken (a junction's map holds many boundaries away from the path);
+    the exact distance is float32, as the sampled ones are."""
+    lo_x, lo_y = discs[:, 0].min(), discs[:, 1].min()
+    hi_x, hi_y = discs[:, 0].max(), discs[:, 1].max()
+    boundaries, points = mean.shape[0], mean.shape[1]
+    near_b = np.empty(boundaries * max(points - 1, 0), np.int64)
+    near_n = np.empty_like(near_b)
+    count = 0
+    for b in range(boundaries):
+        for n in range(points - 1):
+            ax, ay, bx, by = mean[b, n, 0], mean[b, n, 1], mean[b, n + 1, 0], mean[b, n + 1, 1]
+            gx = max(max(min(ax, bx) - hi_x, lo_x - max(ax, bx)), 0.0)
+            gy = max(max(min(ay, by) - hi_y, lo_y - max(ay, by)), 0.0)
+            reach = seg_reach[b, n]
+            if gx * gx + gy * gy < reach * reach:
+                near_b[count], near_n[count] = b, n
+                count += 1
+    out_p, out_b, out_n = [], [], []
+    for i in range(len(discs)):
+        px, py = np.float32(discs[i, 0]), np.float32(discs[i, 1])
+        for g in range(count):
+            b, n = near_b[g], near_n[g]
+            d = _segment_distance_sq32(
+                px,
+                py,
+                np.float32(mean[b, n, 0]),
+                np.float32(mean[b, n, 1]),
+                np.float32(mean[b, n + 1, 0]),
+                np.float32(mean[b, n + 1, 1]),
+            )
+            if d < np.float32(seg_reach[b, n] ** 2):
+                out_p.append(i)
+                out_b.append(b)
+                out_n.append(n)
+    return np.array(out_p, np.int64), np.array(out_b, np.int64), np.array(out_n, np.int64)
+
+
+@njit(cache=True)
+def first_departure(
+    discs: np.ndarray,
+    pairs: tuple[np.ndarray, np.ndarray, np.ndarray],
+    samples: np.ndarray,
+    threshold: float,
+    candidates: int,
+    steps: int,
+) -> np.ndarray:
+    """Per candidate and map sample (C, S), 1 − t/T for the first step t at which one of the
+    candidate's discs (C·T'·3, 2) touches its sampled boundary segment of `pairs` (from
+    `near_pairs`), 0 where none does; samples (S, B, N, 2)."""
+    per_cell = len(discs) // (candidates * steps)
+    n_samples = samples.shape[0]
+    hit = np.zeros((candidates * steps, n_samples), np.bool_)
+    limit = np.float32(threshold * threshold)
+    disc_idx, seg_b, seg_n = pairs
+    for m in range(len(disc_idx)):
+        i, b, n = disc_idx[m], seg_b[m], seg_n[m]
+        cell = i // per_cell
+        px, py = np.float32(discs[i, 0]), np.float32(discs[i, 1])
+        for s in range(n_samples):
+            if hit[cell, s]:
+                continue
+            d2 = _segment_distance_sq32(
+                px,
+                py,
+                np.float32(samples[s, b, n, 0]),
+                np.float32(samples[s, b, n, 1]),
+                np.float32(samples[s, b, n + 1, 0]),
+                np.float32(samples[s, b, n + 1, 1]),
+            )
+            if d2 < limit:
+                hit[cell, s] = True
+    out = np.zeros((candidates, n_samples))
+    for c in range(candidates):
+        for s in range(n_samples):
+            for k in range(steps):
+                if hit[c * steps + k, s]:
+                    out[c, s] = 1.0 - k / steps
+                    break
+    return out
