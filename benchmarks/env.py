@@ -31,6 +31,11 @@ Three measurements in the same run, on one core (BLAS and torch limited to one t
   simulation (1 Hz policy, Kinematics observation, IDLE action) with the same number of
   vehicles as the SUMO runs had on average (``vehicles``).
 
+Every rate is that of a warmed-up process: a 1-s episode with the mapper and predictor runs
+first, untimed (``warm_up_cpu_s``: the compiled planner and lane-anchor loops load once per
+process, torch and SUMO pay their first calls); vector-env workers are fresh processes and
+pay it inside their timing.
+
 Rates are simulated seconds per wall-clock second; the ``cpu_`` keys give the same per second
 of this process's CPU time, which is what a shared machine does not distort (on an idle core
 the two agree). Prints JSON: {"pipeline_sim_s_per_s": float, "sim_only_sim_s_per_s": float,
@@ -172,6 +177,16 @@ def pipeline(
     return steps * 0.1 / clock.wall, steps * 0.1 / clock.cpu, float(np.mean(vehicles)), stages
 
 
+def warm_up(seed: int, extra: dict) -> float:
+    """CPU seconds of a 1-s episode run before any clock starts: it loads the compiled planner
+    and lane-anchor loops (numba, from the on-disk cache: once per process) and pays torch's
+    and SUMO's first calls, so that the rates below are those of a process that drives many
+    episodes (a rollout or sweep worker); the key ``warm_up_cpu_s`` reports the cost."""
+    with Clock() as clock:
+        pipeline(1.0, seed, extra)
+    return clock.cpu
+
+
 def _cpu_s(pid: int) -> float:
     """User + system CPU seconds of process `pid` so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -297,11 +312,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
+    mapper = models_in_loop(args.mapper, args.loop_predictor)
+    warm = warm_up(args.seed, mapper)
     pipe, pipe_cpu, veh_pipe, stages = pipeline(args.seconds, args.seed, {})
     sim, sim_cpu, veh_sim = sim_only(args.seconds, args.seed)
     vehicles = round((veh_pipe + veh_sim) / 2)
     hw, hw_cpu = highway_v0(vehicles, min(args.seconds, 30.0), args.seed)
-    mapper = models_in_loop(args.mapper, args.loop_predictor)
     slow_map = {"map_update_s": 0.5}
     more = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -340,6 +356,7 @@ def main() -> None:
         "sim_only_over_highway_v0": round(sim / hw, 1),
         "cpu_sim_only_over_highway_v0": round(sim_cpu / hw_cpu, 1),
         "load_average": round(os.getloadavg()[0], 2),
+        "warm_up_cpu_s": round(warm, 2),
         "stage_cpu_ms_per_step": stages,
         "stage_cpu_ms_per_step_predictor": pred_stages,
         **more,

@@ -6,13 +6,15 @@ configurations below — once with each code base per round, each in its own pro
 thread), alternating, ``--rounds`` times, so that both see the same machine. Prints JSON: per
 configuration, the median sim-s per CPU-s of each side, their ratio (current / baseline), the
 median CPU ms per step of each stage, and the fraction of steps at which the planner's action
-is bit-identical (a speed-up that changes no decision gives 1.0).
+is bit-identical (a speed-up that changes no decision gives 1.0). Each process runs
+`env.warm_up` (a 1-s episode) before its clock starts.
 
 Configurations: ``cv_map_update_0p5`` (constant-velocity forecasts, perception every 0.5 s)
 and ``mapper_predictor_map_update_0p5`` (the quick reference LRPD mapper and predictor in the
 loop, perception every 0.5 s).
 
     python benchmarks/env_baseline.py --baseline REV [--seconds 20] [--rounds 2] [--seed 0]
+        [--configs cv_map_update_0p5 mapper_predictor_map_update_0p5]
 """
 
 from __future__ import annotations
@@ -43,9 +45,10 @@ def worker(spec: str) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from env import pipeline
+    from env import pipeline, warm_up
 
     job = json.loads(spec)
+    warm_up(job["seed"], job["extra"])  # both sides: first calls and compiled loops untimed
     actions: list = []
     _, cpu, _, stages = pipeline(job["seconds"], job["seed"], job["extra"], actions)
     print(json.dumps({"cpu": cpu, "stages": stages, "actions": actions}))
@@ -80,6 +83,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--configs", nargs="+", choices=sorted(CONFIGS), default=list(CONFIGS),
+        help="the configurations to run (default: both)",
+    )  # fmt: skip
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -90,7 +97,8 @@ def main() -> None:
     out: dict = {"baseline": args.baseline, "seconds": args.seconds, "rounds": args.rounds}
     with tempfile.TemporaryDirectory() as tmp:
         base = export(args.baseline, Path(tmp))
-        for name, extra in CONFIGS.items():
+        for name in args.configs:
+            extra = CONFIGS[name]
             job = {"seconds": args.seconds, "seed": args.seed, "extra": extra}
             runs: dict[str, list[dict]] = {"baseline": [], "current": []}
             for _ in range(args.rounds):

@@ -1,4 +1,5 @@
-"""Compiled inner loops of the planner's risks (`simbench.env.planner_risk`).
+"""Compiled inner loops of the planner: its risks (`simbench.env.planner_risk`) and the
+choice of the centerline to follow (`simbench.env.planner_path`).
 
 The risks are small arrays — 25 candidates × 30 steps × a few dozen (agent, mode) pairs or
 (disc, segment) pairs — so numpy spends its time on per-call overhead and (…, 3, 3, 2)
@@ -235,3 +236,102 @@ def first_departure(
                     out[c, s] = 1.0 - k / steps
                     break
     return out
+
+
+@njit(cache=True)
+def _point_segment_distance(px: float, py: float, line: np.ndarray) -> float:
+    """Distance from (px, py) to the polyline `line` (P, 2): the nearest of its segments."""
+    best = np.inf
+    for i in range(len(line) - 1):
+        ax, ay = line[i, 0], line[i, 1]
+        dx, dy = line[i + 1, 0] - ax, line[i + 1, 1] - ay
+        dd = max(dx * dx + dy * dy, 1e-12)
+        t = min(max(((px - ax) * dx + (py - ay) * dy) / dd, 0.0), 1.0)
+        qx, qy = px - ax - t * dx, py - ay - t * dy
+        best = min(best, math.sqrt(qx * qx + qy * qy))
+    return best
+
+
+@njit(cache=True)
+def best_centerline(
+    lines: np.ndarray, search: float, waypoint: np.ndarray, use_waypoint: bool
+) -> np.ndarray:
+    """The centerline path (P, 2) to follow, oriented along the ego's heading and chained
+    with up to four continuations (`planner_path._best_line`), or an empty (0, 2) array.
+    lines (L, N, 2) ego frame; `waypoint` (2,) is read only when `use_waypoint`."""
+    n_lines, n = lines.shape[0], lines.shape[1]
+    oriented = np.empty_like(lines)
+    distance = np.empty(n_lines)
+    err = np.empty(n_lines)
+    ahead = np.empty(n_lines)
+    for e in range(n_lines):
+        # the ego's (origin's) projection on the line: `_project_lines`
+        best, bj = np.inf, 0
+        total = 0.0
+        behind_at = 0.0
+        for j in range(n - 1):
+            ax, ay = lines[e, j, 0], lines[e, j, 1]
+            dx, dy = lines[e, j + 1, 0] - ax, lines[e, j + 1, 1] - ay
+            seg = math.sqrt(dx * dx + dy * dy)
+            t = min(max(-(ax * dx + ay * dy) / max(seg**2, 1e-12), 0.0), 1.0)
+            qx, qy = ax + t * dx, ay + t * dy
+            dist = math.sqrt(qx * qx + qy * qy)
+            if dist < best:
+                best, bj, behind_at = dist, j, total + t * seg
+            total += seg
+        dx, dy = lines[e, bj + 1, 0] - lines[e, bj, 0], lines[e, bj + 1, 1] - lines[e, bj, 1]
+        heading = math.atan2(dy, dx)
+        behind, in_front = behind_at, total - behind_at
+        back = abs(heading) > np.pi / 2
+        if back:
+            heading = (heading + 2 * np.pi) % (2 * np.pi) - np.pi
+            behind, in_front = in_front, behind
+            for j in range(n):
+                oriented[e, j] = lines[e, n - 1 - j]
+        else:
+            oriented[e] = lines[e]
+        distance[e], err[e], ahead[e] = best, abs(heading), in_front
+    # both orientations of every line, for the continuations: `_line_ends`
+    both = np.empty((2 * n_lines, n, 2))
+    both[:n_lines] = oriented
+    for e in range(n_lines):
+        for j in range(n):
+            both[n_lines + e, j] = oriented[e, n - 1 - j]
+    start_heading = np.empty(2 * n_lines)
+    for e in range(2 * n_lines):
+        start_heading[e] = math.atan2(both[e, 1, 1] - both[e, 0, 1], both[e, 1, 0] - both[e, 0, 0])
+    line_cost = np.empty(2 * n_lines)
+    if use_waypoint:
+        for e in range(2 * n_lines):
+            line_cost[e] = _point_segment_distance(waypoint[0], waypoint[1], both[e])
+    chosen = np.empty((0, 2))
+    chosen_cost = np.inf
+    buffer = np.empty((5 * n, 2))
+    for k in range(n_lines):
+        if not (distance[k] <= search and err[k] <= np.pi / 3 and ahead[k] >= 1.0):
+            continue
+        count = n
+        buffer[:n] = oriented[k]
+        for _ in range(4):  # `_chain`
+            ex, ey = buffer[count - 1, 0], buffer[count - 1, 1]
+            end_heading = math.atan2(ey - buffer[count - 2, 1], ex - buffer[count - 2, 0])
+            pick, pick_cost = -1, np.inf
+            for f in range(2 * n_lines):
+                gx, gy = both[f, 0, 0] - ex, both[f, 0, 1] - ey
+                gap = math.sqrt(gx * gx + gy * gy)
+                turn = abs((start_heading[f] - end_heading + np.pi) % (2 * np.pi) - np.pi)
+                hx, hy = both[f, n - 1, 0] - ex, both[f, n - 1, 1] - ey
+                if gap <= 2.5 and turn <= np.pi / 4 and math.sqrt(hx * hx + hy * hy) >= 2.0:
+                    c = line_cost[f] if use_waypoint else gap
+                    if c < pick_cost:
+                        pick, pick_cost = f, c
+            if pick < 0:
+                break
+            buffer[count : count + n - 1] = both[pick, 1:]
+            count += n - 1
+        cost = distance[k] + 3.0 * err[k]
+        if use_waypoint:
+            cost += 0.5 * _point_segment_distance(waypoint[0], waypoint[1], buffer[:count])
+        if cost < chosen_cost:
+            chosen, chosen_cost = buffer[:count].copy(), cost
+    return chosen

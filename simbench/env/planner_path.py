@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from simbench.env import planner_kernels as kernels
 from simbench.roads.types import MapClass
 
 if TYPE_CHECKING:
@@ -54,63 +55,16 @@ def _oriented(lines: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 def _best_line(lines: np.ndarray, search: float, waypoint: np.ndarray | None) -> np.ndarray | None:
     """The line of `lines` (L, N, 2) to follow, oriented and chained with its continuations:
     the cheapest by distance + 3 m/rad · |heading error| + 0.5 · (distance from the
-    navigation waypoint to the chained path)."""
-    if len(lines) == 0:
+    navigation waypoint to the chained path). Continuations: a line (either direction) whose
+    start lies within 2.5 m of the path's end, turning by less than 45° and reaching on at
+    least 2 m; among several the nearest (to the waypoint, when given); at most four links.
+    One compiled pass (`planner_kernels.best_centerline`)."""
+    if len(lines) == 0 or lines.shape[1] < 2:
         return None
-    lines, proj = _oriented(lines)
-    err = np.abs(proj["heading"])
-    ok = (proj["distance"] <= search) & (err <= np.pi / 3) & (proj["ahead"] >= 1.0)
-    best, best_cost = None, np.inf
-    ends = _line_ends(lines)
-    for k in np.flatnonzero(ok):  # the few lines near the ego
-        path = _chain(lines[k], ends, waypoint)
-        cost = proj["distance"][k] + 3.0 * err[k]
-        if waypoint is not None:
-            cost += 0.5 * _polyline_distance(waypoint, path)
-        if cost < best_cost:
-            best, best_cost = path, cost
-    return best
-
-
-def _polyline_distance(p: np.ndarray, line: np.ndarray) -> float:
-    return float(_point_segment_distance(p, line[:-1], line[1:]).min())
-
-
-def _line_ends(lines: np.ndarray) -> dict[str, np.ndarray]:
-    """Both orientations of every line (2L, N, 2) with their start points and headings."""
-    both = np.concatenate([lines, lines[:, ::-1]])
-    d = both[:, 1] - both[:, 0]
-    return {
-        "lines": both,
-        "start": both[:, 0],
-        "end": both[:, -1],
-        "heading": np.arctan2(d[:, 1], d[:, 0]),
-    }
-
-
-def _chain(
-    path: np.ndarray, ends: dict[str, np.ndarray], waypoint: np.ndarray | None
-) -> np.ndarray:
-    """Append lines that continue from the end of `path` (a start within 2.5 m of it,
-    turning by less than 45°, reaching on); among several, the nearest to the navigation
-    waypoint. At most four links, each one vectorised over the lines."""
-    for _ in range(4):
-        end = path[-1]
-        end_dir = path[-1] - path[-2]
-        end_heading = np.arctan2(end_dir[1], end_dir[0])
-        gap = np.linalg.norm(ends["start"] - end, axis=1)
-        turn = np.abs((ends["heading"] - end_heading + np.pi) % (2 * np.pi) - np.pi)
-        ok = (gap <= 2.5) & (turn <= np.pi / 4) & (np.linalg.norm(ends["end"] - end, axis=1) >= 2.0)
-        if not ok.any():
-            break
-        if waypoint is None:
-            cost = gap
-        else:
-            cand = ends["lines"]
-            cost = _point_segment_distance(waypoint, cand[:, :-1], cand[:, 1:]).min(1)
-        k = int(np.argmin(np.where(ok, cost, np.inf)))
-        path = np.concatenate([path, ends["lines"][k, 1:]])
-    return path
+    use = waypoint is not None
+    point = np.asarray(waypoint if use else (0.0, 0.0), np.float64)
+    path = kernels.best_centerline(np.ascontiguousarray(lines, np.float64), search, point, use)
+    return path if len(path) else None
 
 
 def _offset_line(line: np.ndarray, shift: float) -> np.ndarray:
@@ -218,11 +172,3 @@ def _curve_speed(
         return np.inf
     k = float(kappa[ahead].max())
     return float(np.sqrt(cfg.max_lat_accel / k)) if k > 1e-6 else np.inf
-
-
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points p to segments [a, b] (broadcast over leading dims, last dim 2)."""
-    d = b - a
-    dd = np.maximum((d * d).sum(-1), 1e-12)
-    t = np.clip(((p - a) * d).sum(-1) / dd, 0.0, 1.0)
-    return np.linalg.norm(p - a - t[..., None] * d, axis=-1)
