@@ -104,3 +104,29 @@ def test_first_departure_is_the_earliest_touch_in_every_sample():
         discs[pairs[0]], mean[pairs[1], pairs[2]], mean[pairs[1], pairs[2] + 1]
     )
     assert (d_mean < reach[pairs[1], pairs[2]] + 1e-5).all()
+
+
+def test_centerline_chain_follows_the_waypoint_at_a_fork():
+    from simbench.env.planner import PlannerConfig
+    from simbench.env.planner_path import reference_path
+    from simbench.roads.types import MapClass
+
+    x = np.linspace(-10.0, 10.0, 20)
+    u = np.linspace(0.0, 19.0, 20)
+    lines = np.stack(
+        [
+            np.stack([x, np.zeros(20)], -1)[::-1],  # the ego's lane, stored backwards
+            np.stack([10.3 + u, np.zeros(20)], -1),  # straight on, 0.3 m gap
+            np.stack([10.0 + u * np.cos(0.6), 1.0 + u * np.sin(0.6)], -1),  # left, 1 m gap
+            np.stack([10.0 + u * np.cos(1.2), u * np.sin(1.2)], -1),  # turns 69°: never
+            np.stack([x, np.full(20, 7.0)], -1),  # too far from the ego to follow
+        ]
+    )
+    classes = np.full(5, MapClass.CENTERLINE)
+    cfg = PlannerConfig()
+    ref, source = reference_path(lines, classes, cfg, 40.0)
+    assert source == "centerline" and ref[0, 0] < 0.0  # oriented along the ego's heading
+    assert abs(np.interp(25.0, ref[:, 0], ref[:, 1])) < 1e-6  # the nearer start: straight on
+    left, _ = reference_path(lines, classes, cfg, 40.0, waypoint=np.array([20.0, 12.0]))
+    assert left[-1, 1] > 10.0  # towards the waypoint: the left branch
+    assert np.all(np.abs(np.diff(left, axis=0)).sum(1) > 0.5)  # resampled every metre
