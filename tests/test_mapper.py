@@ -95,6 +95,9 @@ def test_forward_shapes_and_loss_for_every_head(head: str, batch: dict) -> None:
     outputs = model.forward_batch(batch)
     assert len(outputs) == cfg.num_layers
     out = outputs[-1]
+    (last,) = model.forward_batch(batch, every_layer=False)  # inference: the last layer alone
+    for name in ("logits", "points", "extra"):
+        assert torch.equal(getattr(last, name), getattr(out, name))
     assert out.logits.shape == (2, 10, 4)
     assert out.points.shape == (2, 10, 20, 2)
     bev = cfg.bev

@@ -267,7 +267,7 @@ class MapperMap(MapEstimator):
         ]
         proposals = self._proposals([obs for _, obs, _ in items])
         with torch.inference_mode():
-            out = self.model(torch.from_numpy(np.stack(rasters)), proposals)[-1]
+            out = self.model(torch.from_numpy(np.stack(rasters)), proposals, every_layer=False)[-1]
             dist = self.model.distribution(out, self.kappa)
             best, cls = out.logits.sigmoid().max(-1)
             marginals = dist.marginals().numpy()

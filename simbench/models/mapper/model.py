@@ -325,12 +325,12 @@ class Mapper(nn.Module):
     def uses_proposals(self) -> bool:
         return self.cfg.proposals == "observation"
 
-    def forward_batch(self, batch: dict) -> list[MapperOutput]:
+    def forward_batch(self, batch: dict, every_layer: bool = True) -> list[MapperOutput]:
         """`forward` on a `collate_keyframes` batch: its raster and, when this mapper uses
         them, its observation proposals (on the raster's device)."""
         raster = batch["raster"]
         props = Proposals.from_batch(batch).to(raster.device) if self.uses_proposals else None
-        return self(raster, props)
+        return self(raster, props, every_layer)
 
     def uncertainty_parameters(self) -> list[nn.Parameter]:
         """The parameters of the uncertainty head (empty for det)."""
@@ -339,10 +339,16 @@ class Mapper(nn.Module):
         return [*self.unc_point.parameters(), *self.unc_head.parameters()]
 
     def forward(
-        self, raster: torch.Tensor, proposals: Proposals | None = None
+        self,
+        raster: torch.Tensor,
+        proposals: Proposals | None = None,
+        every_layer: bool = True,
     ) -> list[MapperOutput]:
         """raster (B, C_in, H, W); proposals: the observed elements (required when the config
-        says ``proposals = "observation"``, ignored otherwise)."""
+        says ``proposals = "observation"``, ignored otherwise). One output per decoder layer
+        (the loss supervises each), or with ``every_layer=False`` the last alone — the same
+        numbers, without the heads of the layers before it (inference reads only the last;
+        the heads feed no later layer)."""
         if raster.ndim != 4 or raster.shape[1] != self.cfg.in_channels:
             raise DataError(
                 f"mapper expects rasters (B, {self.cfg.in_channels}, H, W), got "
@@ -361,11 +367,13 @@ class Mapper(nn.Module):
                 )
             x, ref, class_prior = self._seed(x, ref, proposals)
         outputs = []
-        for layer, update in zip(self.layers, self.ref_update):
+        last = len(self.layers) - 1
+        for i, (layer, update) in enumerate(zip(self.layers, self.ref_update)):
             pos = self.query_pos(sine_embed(ref, self.cfg.d_model))
             x = layer(x, pos, ref, fmap)
             new_ref = torch.sigmoid(_inverse_sigmoid(ref) + update(x))
-            outputs.append(self._heads(x, new_ref, class_prior))
+            if every_layer or i == last:
+                outputs.append(self._heads(x, new_ref, class_prior))
             ref = new_ref.detach()
         return outputs
 

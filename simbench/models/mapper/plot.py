@@ -39,7 +39,7 @@ def plot_predictions(
     for ax, (label, model) in zip(axes[0], runs):
         bev = model.cfg.bev
         with torch.no_grad():
-            o = model.forward_batch(batch)[-1]
+            o = model.forward_batch(batch, every_layer=False)[-1]
         raster = batch["raster"][0, :4].amax(0).numpy()
         # Raster rows run from x_max down, columns from y_max rightwards: forward up, left left.
         ax.imshow(

@@ -49,7 +49,7 @@ def iterate_outputs(
             [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
         )
         moved = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        out = model.forward_batch(moved)[-1]
+        out = model.forward_batch(moved, every_layer=False)[-1]
         yield (
             batch,
             MapperOutput(*(t.cpu() for t in (out.logits, out.points_norm, out.points, out.extra))),
