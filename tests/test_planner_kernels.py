@@ -130,3 +130,35 @@ def test_centerline_chain_follows_the_waypoint_at_a_fork():
     left, _ = reference_path(lines, classes, cfg, 40.0, waypoint=np.array([20.0, 12.0]))
     assert left[-1, 1] > 10.0  # towards the waypoint: the left branch
     assert np.all(np.abs(np.diff(left, axis=0)).sum(1) > 0.5)  # resampled every metre
+
+
+def test_gradient_is_numpys():
+    ref = _paths(np.random.default_rng(4), 1, 30)[0]
+    np.testing.assert_array_equal(kernels.gradient(ref), np.gradient(ref, axis=0))
+
+
+def test_candidate_paths_reach_their_targets_along_the_reference():
+    x = np.arange(-5.0, 80.0)
+    ref = np.stack([x, np.zeros_like(x)], 1)  # straight along x, every metre
+    s_ref = np.arange(len(ref)) * 1.0
+    tangent = np.tile([1.0, 0.0], (len(ref), 1))
+    offsets = np.array([0.0, 1.0, 0.0])
+    targets = np.array([12.0, 8.0, 0.0])
+    hard = np.array([False, False, True])
+    paths, speeds = kernels.candidate_paths(
+        ref, s_ref, tangent, 5.0, 0.0, 0.0, 10.0, offsets, targets, hard, 30, 0.1,
+        2.0, 6.0, 2.0, 3.0,
+    )  # fmt: skip
+    # speed changes at (target − v)/accel_time within the limits, then holds; the hard stop
+    # brakes at max_decel to 0 and stays
+    np.testing.assert_allclose(speeds[0, :10], 10.0 + 1.0 * np.arange(1, 11) * 0.1)
+    np.testing.assert_allclose(speeds[1, -1], 8.0)
+    np.testing.assert_allclose(speeds[2, :16], np.maximum(10.0 - 6.0 * np.arange(1, 17) * 0.1, 0))
+    assert (speeds[2, 17:] == 0.0).all()
+    # positions: the trapezoidal integral of the speed, shifted left by the offset once the
+    # quintic has reached it (3 s), and never ahead of where they started at a standstill
+    travelled = np.cumsum(0.5 * (np.r_[10.0, speeds[0, :-1]] + speeds[0]) * 0.1)
+    np.testing.assert_allclose(paths[0, :, 0], travelled, atol=1e-12)  # s0 = 5 m: x = 0
+    np.testing.assert_allclose(paths[1, -1, 1], 1.0, atol=1e-12)
+    assert np.all(np.diff(paths[1, :, 1]) >= -1e-12) and paths[1, 0, 1] < 0.01
+    assert np.all(np.diff(paths[2, :, 0]) >= 0.0)

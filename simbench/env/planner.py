@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from simbench.config import check_range, from_dict
+from simbench.env import planner_kernels as kernels
 from simbench.env.planner_candidates import DT as _DT
 from simbench.env.planner_candidates import (
     _lateral_accel,
@@ -352,7 +353,7 @@ class LanePlanner:
         cfg = self.config
         lookahead = max(cfg.min_lookahead_m, cfg.lookahead_time_s * speed)
         s_target = min(s0 + lookahead, float(s_ref[-1]))
-        tangent = np.gradient(ref, axis=0)
+        tangent = kernels.gradient(ref)
         tx, ty = (
             np.interp(s_target, s_ref, tangent[:, 0]),
             np.interp(s_target, s_ref, tangent[:, 1]),

@@ -7,6 +7,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from simbench.env import planner_kernels as kernels
+
 if TYPE_CHECKING:
     from simbench.env.planner import PlannerConfig
 
@@ -35,32 +37,12 @@ def candidates(
     offsets = np.repeat(np.asarray(cfg.lateral_offsets, np.float64), len(factors))
     targets = np.tile(factors, len(cfg.lateral_offsets)) * desired
     hard = np.tile(np.arange(len(factors)) == len(factors) - 1, len(cfg.lateral_offsets))
-    t = np.arange(1, horizon + 1) * DT
-    rate = np.clip((targets - speed) / cfg.accel_time_s, -cfg.max_decel, cfg.max_accel)
-    rate = np.where(hard, -cfg.max_decel, rate)
-    v = speed + rate[:, None] * t
-    v = np.where(
-        rate[:, None] >= 0, np.minimum(v, targets[:, None]), np.maximum(v, targets[:, None])
-    )
-    v = np.maximum(v, 0.0)
-    s = s0 + np.cumsum(
-        0.5 * (np.concatenate([np.full((len(v), 1), speed), v[:, :-1]], 1) + v) * DT, 1
-    )
-    # Quintic lateral profile d(τ), τ = t / T_lat: from (d0, ḋ0, 0) to (d_T, 0, 0).
-    big_t = cfg.lateral_time_s
-    d_dot0 = speed * np.sin(-heading0)
-    tau = np.minimum(t / big_t, 1.0)
-    h = big_t * d_dot0
-    poly = _quintic(tau)  # (4, T): basis for d0, v0·T, d_T
-    d = d0 * poly[0] + h * poly[1] + offsets[:, None] * poly[2]
-    xs = np.interp(s, s_ref, ref[:, 0])
-    ys = np.interp(s, s_ref, ref[:, 1])
-    tangent = np.gradient(ref, axis=0)
+    tangent = kernels.gradient(ref)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-    tx = np.interp(s, s_ref, tangent[:, 0])
-    ty = np.interp(s, s_ref, tangent[:, 1])
-    norm = np.maximum(np.hypot(tx, ty), 1e-9)
-    paths = np.stack([xs - d * ty / norm, ys + d * tx / norm], -1)
+    paths, v = kernels.candidate_paths(
+        ref, s_ref, tangent, s0, d0, heading0, speed, offsets, targets, hard, horizon, DT,
+        cfg.accel_time_s, cfg.max_decel, cfg.max_accel, cfg.lateral_time_s,
+    )  # fmt: skip
     return paths, v, offsets, targets
 
 
@@ -68,15 +50,6 @@ def candidate_factors(cfg: PlannerConfig) -> np.ndarray:
     """The speed factors of one offset's candidates: `cfg.speed_factors`, then 0 for the
     hard stop (see `candidates`)."""
     return np.asarray([*cfg.speed_factors, 0.0], np.float64)
-
-
-def _quintic(tau: np.ndarray) -> np.ndarray:
-    """Basis of the quintic with d(0) = a, d'(0) = b (per unit τ), d''(0) = 0, d(1) = c,
-    d'(1) = d''(1) = 0: rows for a, b, c. d = a·B0 + b·B1 + c·B2."""
-    t3, t4, t5 = tau**3, tau**4, tau**5
-    blend = 10 * t3 - 15 * t4 + 6 * t5  # 0 -> 1 with zero end derivatives
-    b1 = tau - 6 * t3 + 8 * t4 - 3 * t5
-    return np.stack([1.0 - blend, b1, blend])
 
 
 def _lateral_accel(paths: np.ndarray) -> np.ndarray:

@@ -335,3 +335,79 @@ def best_centerline(
         if cost < chosen_cost:
             chosen, chosen_cost = buffer[:count].copy(), cost
     return chosen
+
+
+@njit(cache=True)
+def gradient(ref: np.ndarray) -> np.ndarray:
+    """`np.gradient(ref, axis=0)` of a path (P, 2), P ≥ 2, sampled at unit spacing: central
+    differences inside, one-sided at the ends (the same operations)."""
+    p = len(ref)
+    out = np.empty((p, 2))
+    for q in range(2):
+        out[0, q] = (ref[1, q] - ref[0, q]) / 1.0
+        out[p - 1, q] = (ref[p - 1, q] - ref[p - 2, q]) / 1.0
+        for i in range(1, p - 1):
+            out[i, q] = (ref[i + 1, q] - ref[i - 1, q]) / 2.0
+    return out
+
+
+@njit(cache=True)
+def candidate_paths(
+    ref: np.ndarray,
+    s_ref: np.ndarray,
+    unit_tangent: np.ndarray,
+    s0: float,
+    d0: float,
+    heading0: float,
+    speed: float,
+    offsets: np.ndarray,
+    targets: np.ndarray,
+    hard: np.ndarray,
+    horizon: int,
+    dt: float,
+    accel_time: float,
+    max_decel: float,
+    max_accel: float,
+    lateral_time: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Paths (C, T, 2) and speeds (C, T) of the candidates (`planner_candidates.candidates`):
+    per candidate a constant speed change to its target (a hard stop at `max_decel`) and a
+    quintic lateral move from (d0, ḋ0) to its offset over `lateral_time`, along the reference
+    `ref` (P, 2) at arclengths `s_ref` (P,) with unit tangents `unit_tangent` (P, 2)."""
+    c = len(offsets)
+    paths = np.empty((c, horizon, 2))
+    speeds = np.empty((c, horizon))
+    t = np.arange(1, horizon + 1) * dt
+    tau = np.minimum(t / lateral_time, 1.0)
+    h = lateral_time * (speed * math.sin(-heading0))
+    blend = np.empty(horizon)
+    b1 = np.empty(horizon)
+    for k in range(horizon):
+        t3, t4, t5 = math.pow(tau[k], 3.0), math.pow(tau[k], 4.0), math.pow(tau[k], 5.0)
+        blend[k] = 10 * t3 - 15 * t4 + 6 * t5
+        b1[k] = tau[k] - 6 * t3 + 8 * t4 - 3 * t5
+    s = np.empty(horizon)
+    for i in range(c):
+        rate = min(max((targets[i] - speed) / accel_time, -max_decel), max_accel)
+        if hard[i]:
+            rate = -max_decel
+        travelled = 0.0
+        previous = speed
+        for k in range(horizon):
+            v = speed + rate * t[k]
+            v = min(v, targets[i]) if rate >= 0 else max(v, targets[i])
+            v = max(v, 0.0)
+            speeds[i, k] = v
+            travelled += 0.5 * (previous + v) * dt
+            s[k] = s0 + travelled
+            previous = v
+        xs = np.interp(s, s_ref, ref[:, 0])
+        ys = np.interp(s, s_ref, ref[:, 1])
+        tx = np.interp(s, s_ref, unit_tangent[:, 0])
+        ty = np.interp(s, s_ref, unit_tangent[:, 1])
+        for k in range(horizon):
+            d = d0 * (1.0 - blend[k]) + h * b1[k] + offsets[i] * blend[k]
+            norm = max(math.hypot(tx[k], ty[k]), 1e-9)
+            paths[i, k, 0] = xs[k] - d * ty[k] / norm
+            paths[i, k, 1] = ys[k] + d * tx[k] / norm
+    return paths, speeds

@@ -83,7 +83,7 @@ def _still_heading(
         return np.stack([np.cos(yaw), np.sin(yaw)], -1)
     if reference is None or len(reference) < 2:
         return None
-    tangent = np.gradient(reference, axis=0)
+    tangent = kernels.gradient(np.ascontiguousarray(reference, np.float64))
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     j = np.linalg.norm(loc[:, :1] - reference[None], axis=-1).argmin(1)  # (P,)
     return tangent[j]
