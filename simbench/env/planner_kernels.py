@@ -113,6 +113,9 @@ def overlap_risk(
                         if v < d2:
                             d2 = v
                 gap = math.sqrt(d2) - ego_radius - radius[p] - margin
+                # Overlapping discs: 1 plus the depth (m), so that driving deeper into a car
+                # that the (conservative) discs already touch still costs more than standing;
+                # apart: the Laplace tail beyond the gap along the ego–agent direction.
                 if gap <= 0.0:
                     value = 1.0 - gap
                 else:
@@ -205,7 +208,8 @@ def first_departure(
 ) -> np.ndarray:
     """Per candidate and map sample (C, S), 1 − t/T for the first step t at which one of the
     candidate's discs (C·T'·3, 2) touches its sampled boundary segment of `pairs` (from
-    `near_pairs`), 0 where none does; samples (S, B, N, 2)."""
+    `near_pairs`), 0 where none does; samples (S, B, N, 2). Distances in float32: metres
+    within 100 m of the ego, 1e-5 m resolution."""
     per_cell = len(discs) // (candidates * steps)
     n_samples = samples.shape[0]
     hit = np.zeros((candidates * steps, n_samples), np.bool_)
