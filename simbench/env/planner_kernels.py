@@ -257,19 +257,19 @@ def _point_segment_distance(px: float, py: float, line: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def best_centerline(
-    lines: np.ndarray, search: float, waypoint: np.ndarray, use_waypoint: bool
-) -> np.ndarray:
-    """The centerline path (P, 2) to follow, oriented along the ego's heading and chained
-    with up to four continuations (`planner_path._best_line`), or an empty (0, 2) array.
-    lines (L, N, 2) ego frame; `waypoint` (2,) is read only when `use_waypoint`."""
+def oriented_projection(
+    lines: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ego's (origin's) projection on every line (L, N, 2), each line reversed where it
+    points backwards there (a mapper's lines have no reliable direction): the oriented lines
+    (L, N, 2), and per line the distance to its nearest segment, that segment's heading
+    (oriented, |heading| ≤ π/2) and the arclength ahead of the projection (L,)."""
     n_lines, n = lines.shape[0], lines.shape[1]
     oriented = np.empty_like(lines)
     distance = np.empty(n_lines)
-    err = np.empty(n_lines)
+    headings = np.empty(n_lines)
     ahead = np.empty(n_lines)
     for e in range(n_lines):
-        # the ego's (origin's) projection on the line: `_project_lines`
         best, bj = np.inf, 0
         total = 0.0
         behind_at = 0.0
@@ -285,16 +285,28 @@ def best_centerline(
             total += seg
         dx, dy = lines[e, bj + 1, 0] - lines[e, bj, 0], lines[e, bj + 1, 1] - lines[e, bj, 1]
         heading = math.atan2(dy, dx)
-        behind, in_front = behind_at, total - behind_at
-        back = abs(heading) > np.pi / 2
-        if back:
+        in_front = total - behind_at
+        if abs(heading) > np.pi / 2:
             heading = (heading + 2 * np.pi) % (2 * np.pi) - np.pi
-            behind, in_front = in_front, behind
+            in_front = behind_at
             for j in range(n):
                 oriented[e, j] = lines[e, n - 1 - j]
         else:
             oriented[e] = lines[e]
-        distance[e], err[e], ahead[e] = best, abs(heading), in_front
+        distance[e], headings[e], ahead[e] = best, heading, in_front
+    return oriented, distance, headings, ahead
+
+
+@njit(cache=True)
+def best_centerline(
+    lines: np.ndarray, search: float, waypoint: np.ndarray, use_waypoint: bool
+) -> np.ndarray:
+    """The centerline path (P, 2) to follow, oriented along the ego's heading and chained
+    with up to four continuations (`planner_path._best_line`), or an empty (0, 2) array.
+    lines (L, N, 2) ego frame; `waypoint` (2,) is read only when `use_waypoint`."""
+    n_lines, n = lines.shape[0], lines.shape[1]
+    oriented, distance, headings, ahead = oriented_projection(lines)
+    err = np.abs(headings)
     # both orientations of every line, for the continuations: `_line_ends`
     both = np.empty((2 * n_lines, n, 2))
     both[:n_lines] = oriented

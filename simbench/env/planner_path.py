@@ -17,39 +17,14 @@ if TYPE_CHECKING:
 STEP_M = 1.0  # reference path resolution, metres
 
 
-def _project_lines(lines: np.ndarray) -> dict[str, np.ndarray]:
-    """The ego's projection on every line of `lines` (L, N, 2) at once: distance (L,),
-    heading of the nearest segment (L,), arclength behind (L,) and ahead (L,) of it."""
-    a, d = lines[:, :-1], np.diff(lines, axis=1)
-    seg = np.linalg.norm(d, axis=-1)
-    t = np.clip(-(a * d).sum(-1) / np.maximum(seg**2, 1e-12), 0.0, 1.0)
-    dist = np.linalg.norm(a + t[..., None] * d, axis=-1)  # (L, N-1)
-    j = dist.argmin(1)
-    rows = np.arange(len(lines))
-    cum = np.concatenate([np.zeros((len(lines), 1)), np.cumsum(seg, 1)], 1)
-    behind = cum[rows, j] + t[rows, j] * seg[rows, j]
-    return {
-        "distance": dist[rows, j],
-        "heading": np.arctan2(d[rows, j, 1], d[rows, j, 0]),
-        "behind": behind,
-        "ahead": cum[:, -1] - behind,
-    }
-
-
 def _oriented(lines: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """`lines` each reversed where it points backwards at the ego's projection (a mapper's
-    lines have no reliable direction), with their projections (see `_project_lines`)."""
-    proj = _project_lines(lines)
-    back = np.abs(proj["heading"]) > np.pi / 2
-    lines = np.where(back[:, None, None], lines[:, ::-1], lines)
-    proj["heading"] = np.where(
-        back, (proj["heading"] + 2 * np.pi) % (2 * np.pi) - np.pi, proj["heading"]
+    """`lines` (L, N, 2) each reversed where it points backwards at the ego's projection (a
+    mapper's lines have no reliable direction), with the projection's distance, heading and
+    arclength ahead per line (`planner_kernels.oriented_projection`)."""
+    oriented, distance, heading, ahead = kernels.oriented_projection(
+        np.ascontiguousarray(lines, np.float64)
     )
-    proj["ahead"], proj["behind"] = (
-        np.where(back, proj["behind"], proj["ahead"]),
-        np.where(back, proj["ahead"], proj["behind"]),
-    )
-    return lines, proj
+    return oriented, {"distance": distance, "heading": heading, "ahead": ahead}
 
 
 def _best_line(lines: np.ndarray, search: float, waypoint: np.ndarray | None) -> np.ndarray | None:
