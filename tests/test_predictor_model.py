@@ -232,9 +232,12 @@ def test_metrics_match_brute_force_and_merge():
     assert out["minADE"] == pytest.approx(np.mean(ade))
     assert out["minFDE"] == pytest.approx(np.mean(fde))
     assert out["MR"] == pytest.approx(np.mean(np.array(fde) > 2.0))
+    # the newest scored batch, for per-step readouts: the merged-in agents
+    np.testing.assert_array_equal(m.latest()[0], m.values()[0][3:])
     # partially observed futures are not scored
     m.update(modes[:1], target[:1], np.zeros((1, 30), bool))
-    assert m.compute()["count"] == 7
+    assert m.compute()["count"] == 7 and m.count == 7
+    np.testing.assert_array_equal(m.latest()[1], m.values()[1][3:])
     m.reset()
     assert m.count == 0 and np.isnan(m.compute()["minADE"])
 

@@ -37,6 +37,7 @@ class ForecastMetrics:
     def reset(self) -> None:
         self._ade: list[np.ndarray] = []
         self._fde: list[np.ndarray] = []
+        self._count = 0  # kept, not summed: the closed loop asks after every step
 
     def update(self, modes, target, valid) -> None:
         """modes (N, K, F, 2), target (N, F, 2) metres, valid (N, F) bool (numpy arrays or CPU
@@ -47,15 +48,24 @@ class ForecastMetrics:
             ade, fde = min_ade_fde(modes[keep], target[keep])
             self._ade.append(ade)
             self._fde.append(fde)
+            self._count += len(ade)
 
     def merge(self, other: ForecastMetrics) -> None:
         """Add the agents accumulated by `other` (same threshold)."""
         self._ade.extend(other._ade)
         self._fde.extend(other._fde)
+        self._count += other._count
 
     @property
     def count(self) -> int:
-        return int(sum(len(a) for a in self._ade))
+        return self._count
+
+    def latest(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-agent (minADE, minFDE) of the newest update that scored an agent (empty before
+        any): what a per-step readout needs, without concatenating the whole history."""
+        if not self._ade:
+            return np.zeros(0), np.zeros(0)
+        return self._ade[-1], self._fde[-1]
 
     def values(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-agent (minADE, minFDE) arrays, metres."""

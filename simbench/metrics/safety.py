@@ -385,8 +385,7 @@ class ForecastAccuracy(SafetyMetric):
             before = self._metrics.count
             self._metrics.update(record.loc, target, valid)
             if self._metrics.count > before:
-                ade, fde = self._metrics.values()
-                ade, fde = ade[before:], fde[before:]
+                ade, fde = self._metrics.latest()
                 out = {
                     "forecast_count": float(len(ade)),
                     "forecast_minADE": float(ade.mean()),
