@@ -307,3 +307,21 @@ def test_env_forecaster_feeds_anchors_and_invariant_features(tmp_path, monkeypat
     assert torch.isfinite(seen["map_invariant"]).all() and seen["map_invariant"].abs().max() > 0
     a = obs["agent_mask"] > 0
     assert np.isfinite(obs["forecast_loc"][a]).all()
+
+
+def test_current_speeds_use_the_last_valid_steps():
+    from simbench.models.predictor.anchors import current_speeds
+
+    history = np.zeros((3, 10, 2))
+    history[:, :, 0] = np.arange(10) * 0.5  # 5 m/s along x
+    history[1, 7:, 0] = 100.0  # agent 1's last three steps are invalid below
+    valid = np.ones((3, 10), bool)
+    valid[1, 7:] = False
+    valid[1, 2] = False  # a gap further back
+    valid[2, :9] = False  # agent 2: one valid step only
+    speeds = current_speeds(history, valid, np.array([0, 1, 2]), 0.1, 5)
+    # agent 0: steps 4..9; agent 1: its last six valid steps 0, 1, 3, 4, 5, 6 — 0 to 6
+    np.testing.assert_allclose(speeds, [5.0, 5.0, 0.0])
+    history[1, 0, 0] = -1.0  # the oldest step the window reaches: (3.0 + 1.0) m over 0.6 s
+    assert current_speeds(history, valid, np.array([1]), 0.1, 5)[0] == pytest.approx(4.0 / 0.6)
+    assert current_speeds(history, valid, np.array([1]), 0.1, 2)[0] == pytest.approx(5.0)

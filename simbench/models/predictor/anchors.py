@@ -64,13 +64,31 @@ def lane_anchor(
     return path[0] if found[0] else None
 
 
-def current_speed(history: np.ndarray, valid: np.ndarray, dt: float = 0.1, window: int = 5):
-    """m/s from the last `window` valid steps of `history` (H, 2), 0 without two."""
-    idx = np.flatnonzero(valid)
-    if len(idx) < 2:
-        return 0.0
-    idx = idx[-(window + 1) :]
-    return float(np.linalg.norm(history[idx[-1]] - history[idx[0]]) / ((idx[-1] - idx[0]) * dt))
+@njit(cache=True)
+def current_speeds(
+    history: np.ndarray, valid: np.ndarray, rows: np.ndarray, dt: float = 0.1, window: int = 5
+) -> np.ndarray:
+    """m/s of agents `rows` (R,) of `history` (A, H, 2) / `valid` (A, H): the displacement over
+    their last `window` valid steps (from the (window + 1)-th last valid one to the last) over
+    its duration; 0 for an agent with fewer than two valid steps."""
+    out = np.zeros(len(rows))
+    for q in range(len(rows)):
+        i = rows[q]
+        last, first, seen = -1, -1, 0
+        for k in range(history.shape[1] - 1, -1, -1):
+            if valid[i, k]:
+                if last < 0:
+                    last = k
+                first = k
+                seen += 1
+                if seen == window + 1:
+                    break
+        if seen < 2:
+            continue
+        dx = history[i, last, 0] - history[i, first, 0]
+        dy = history[i, last, 1] - history[i, first, 1]
+        out[q] = math.sqrt(dx * dx + dy * dy) / ((last - first) * dt)
+    return out
 
 
 def batch_anchors(
@@ -90,7 +108,9 @@ def batch_anchors(
     live = np.flatnonzero(history_valid[:, -1])
     if lines is None or len(live) == 0:
         return np.zeros((a, steps, 2), np.float32), np.zeros(a, bool)
-    speeds = np.array([current_speed(history[i], history_valid[i]) for i in live])
+    speeds = current_speeds(
+        np.ascontiguousarray(history), np.ascontiguousarray(history_valid), live, DT_S
+    )
     path, found = _anchor_kernel(
         np.ascontiguousarray(lines),
         np.ascontiguousarray(history[live, -1], np.float64),
