@@ -7,7 +7,10 @@ once with constant-velocity forecasts and once with the quick reference LRPD map
 predictor (`env.models_in_loop`), the two configurations in turns. Prints JSON: per
 configuration the sim-s per CPU-s of every round, their median and range, and per round the
 simulation stage's CPU ms per step (libsumo stepping and reading the vehicles back: the same
-work in every round, so a gauge of the machine's speed at the time).
+work in every round, so a gauge of the machine's speed at the time) and the product of the
+two (``rate_x_gauge``, sim-s per CPU-s × ms: constant where the whole step slows down with
+the machine, as it has here within ±5 %; the rate that a machine whose libsumo step takes g ms
+would give is then about ``rate_x_gauge`` / g).
 
     python benchmarks/throughput.py [--rounds 5] [--episodes 8] [--seconds 20] [--seed 0]
 """
@@ -72,6 +75,7 @@ def main() -> None:
             "median": round(statistics.median(rates[name]), 3),
             "range": [min(rates[name]), max(rates[name])],
             "simulation_cpu_ms_per_step": gauge[name],
+            "rate_x_gauge": [round(r * g, 2) for r, g in zip(rates[name], gauge[name])],
         }
     out["load_average"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
