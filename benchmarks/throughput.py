@@ -9,8 +9,8 @@ configuration the sim-s per CPU-s of every round, their median and range, and pe
 simulation stage's CPU ms per step (libsumo stepping and reading the vehicles back: the same
 work in every round, so a gauge of the machine's speed at the time) and the product of the
 two (``rate_x_gauge``, sim-s per CPU-s × ms: constant where the whole step slows down with
-the machine, as it has here within ±5 %; the rate that a machine whose libsumo step takes g ms
-would give is then about ``rate_x_gauge`` / g).
+the machine, as it has here to within ±10 %; the rate on a machine whose libsumo step takes
+g ms is then about ``rate_x_gauge`` / g).
 
     python benchmarks/throughput.py [--rounds 5] [--episodes 8] [--seconds 20] [--seed 0]
 """
