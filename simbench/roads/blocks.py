@@ -25,6 +25,14 @@ from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from simbench.errors import SimbenchError
+from simbench.roads.plain_xml import (
+    Connection,
+    Crossing,
+    Forbidden,
+    PlainEdge,
+    PlainNode,
+    Roundabout,
+)
 
 BLOCK_TYPES: tuple[str, ...] = (
     "straight",
@@ -52,7 +60,6 @@ ARM_EXTRA = 25.0
 ARC_STEP = 2.0
 END_CHORD = 0.3
 SIDEWALK_WIDTH = 2.0
-CROSSING_WIDTH = 4.0
 RAMP_ANGLE = math.radians(20.0)
 # Length of the road after an acceleration lane ends / before a deceleration lane opens, m.
 TAPER = 30.0
@@ -91,72 +98,6 @@ class Socket:
     node: str
     xy: tuple[float, float]
     heading: float
-
-
-@dataclass(frozen=True)
-class PlainNode:
-    """A SUMO plain-XML node; x, y in metres, world frame; kind is its SUMO node type."""
-
-    id: str
-    x: float
-    y: float
-    kind: str = "priority"
-
-
-@dataclass(frozen=True)
-class PlainEdge:
-    """A SUMO plain-XML edge.
-
-    shape: (P, 2) float64, metres, world frame, from the `src` node to the `dst` node.
-    spread: SUMO spreadType, "right" (lanes right of the shape) or "center".
-    sidewalk: sidewalk width in metres, 0 for none.
-    """
-
-    id: str
-    src: str
-    dst: str
-    shape: np.ndarray
-    lanes: int
-    width: float
-    speed: float
-    spread: str = "right"
-    sidewalk: float = 0.0
-
-
-@dataclass(frozen=True)
-class Crossing:
-    """A pedestrian crossing at `node` over the two edges of one arm."""
-
-    node: str
-    edges: tuple[str, str]
-    width: float = CROSSING_WIDTH
-
-
-@dataclass(frozen=True)
-class Connection:
-    """An explicit lane-to-lane connection; SUMO lane indices (from the right, 0, where a
-    sidewalk is lane 0)."""
-
-    src: str
-    dst: str
-    src_lane: int
-    dst_lane: int
-
-
-@dataclass(frozen=True)
-class Forbidden:
-    """A connection netconvert would guess but the road does not have: `src` -> `dst`."""
-
-    src: str
-    dst: str
-
-
-@dataclass(frozen=True)
-class Roundabout:
-    """A SUMO roundabout: its ring nodes and ring edges, in driving order."""
-
-    nodes: tuple[str, ...]
-    edges: tuple[str, ...]
 
 
 @dataclass
@@ -589,14 +530,8 @@ __all__ = [
     "BLOCK_TYPES",
     "CROSSING_BLOCKS",
     "Block",
-    "Connection",
-    "Crossing",
-    "Forbidden",
     "Grammar",
-    "PlainEdge",
     "PlainNetwork",
-    "PlainNode",
-    "Roundabout",
     "Socket",
     "grow",
 ]
