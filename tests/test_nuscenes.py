@@ -17,11 +17,8 @@ from simbench.data.generate import generate_dataset
 from simbench.data.reader import open_dataset
 from simbench.errors import ConfigError, DataError, InputFileError, MissingDependencyError
 from simbench.geometry import wrap_angle
-from simbench.roads.nuscenes import (
-    centerline_chains,
-    quaternion_yaw,
-    scene_tokens,
-)
+from simbench.roads.nuscenes import centerline_chains
+from simbench.roads.nuscenes_tables import quaternion_yaw, scene_tokens
 from simbench.roads.patch import PatchExtractor
 from simbench.roads.source import RoadBuild, make_road_source
 from simbench.roads.types import LaneGraph, MapClass, RoadMap
@@ -436,11 +433,11 @@ def test_traffic_needs_nuscenes_road(full_map: RoadMap) -> None:
 
 
 def test_missing_devkit_message(monkeypatch: pytest.MonkeyPatch) -> None:
-    import simbench.roads.nuscenes as nus
+    import simbench.roads.nuscenes_tables as nus
 
     monkeypatch.setitem(sys.modules, "nuscenes.map_expansion.map_api", None)
     with pytest.raises(MissingDependencyError) as exc:
-        nus._devkit()
+        nus.devkit()
     assert "pip install --no-deps nuscenes-devkit" in one_line(exc)
 
 
@@ -448,7 +445,7 @@ def test_devkit_import_keeps_matplotlib_style(dataroot: Path) -> None:
     code = (
         "import sys, matplotlib, matplotlib.pyplot\n"
         "before = dict(matplotlib.rcParams)\n"
-        "from simbench.roads.nuscenes import _devkit; _devkit()\n"
+        "from simbench.roads.nuscenes_tables import devkit; devkit()\n"
         "assert 'nuscenes.map_expansion.map_api' in sys.modules\n"
         "print(dict(matplotlib.rcParams) == before)\n"
     )

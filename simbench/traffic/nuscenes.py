@@ -21,7 +21,7 @@ import numpy as np
 from simbench.config import check_choice
 from simbench.errors import ConfigError
 from simbench.geometry import wrap_angle
-from simbench.roads.nuscenes import load_nuscenes, quaternion_yaw, scene_keyframes
+from simbench.roads.nuscenes_tables import load_nuscenes, quaternion_yaw, scene_keyframes
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
 from simbench.traffic.scene import AgentType, Scene, Tracks
