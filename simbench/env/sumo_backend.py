@@ -49,7 +49,15 @@ from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorE
 from simbench.env.signals import NetworkLinks
 from simbench.errors import ConfigError, InputFileError, SimbenchError
 from simbench.roads.source import RoadBuild
-from simbench.traffic.sumo import (
+from simbench.traffic.sumo import sumo_angle_to_heading
+from simbench.traffic.sumo_connection import (
+    SumoConnection,
+    SumoStartError,
+    check_interface,
+    libsumo_module,
+    start_sumo,
+)
+from simbench.traffic.sumo_demand import (
     ROUTE_TRIES,
     VEHICLE_CLASS,
     add_density_demand,
@@ -58,14 +66,6 @@ from simbench.traffic.sumo import (
     passenger_edges,
     random_route,
     resolve_demand,
-    sumo_angle_to_heading,
-)
-from simbench.traffic.sumo_connection import (
-    SumoConnection,
-    SumoStartError,
-    check_interface,
-    libsumo_module,
-    start_sumo,
 )
 
 EGO_ID = "ego"
