@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from simbench.bench.report import _ci, _f, number
+from simbench.bench.report import number
+from simbench.bench.report_markdown import fmt, fmt_ci
 from simbench.bench.structure import (
     GridSpec,
     cell_noise,
@@ -91,7 +92,7 @@ def test_report_block_and_table_of_one_cell() -> None:
     block = report_block({"cells": [cell], "half_width": 0.03, "episode_s": 10.0}, number)
     assert "wall_s" not in block["cells"][0]  # nothing machine-dependent in report.json
     assert block["cells"][0]["paired"]["lrpd-iid"]["score"]["mean"] == pytest.approx(0.1)
-    table = "\n".join(markdown(block, _f, _ci))
+    table = "\n".join(markdown(block, fmt, fmt_ci))
     assert "| correlated | 10 | ×4 | 6 |" in table and "+0.100 [+0.100, +0.100]" in table
     assert block["pooled"]["lrpd-iid"]["score"]["cells"] == 1 and "Pooled over the cells" in table
 
