@@ -63,8 +63,8 @@ from simbench.traffic.sumo_demand import (
     add_density_demand,
     add_poisson_demand,
     add_vehicle,
+    chained_route,
     passenger_edges,
-    random_route,
     resolve_demand,
 )
 
@@ -260,16 +260,8 @@ class SumoBackend(SimBackend):
             add_density_demand(ls, rng, edges, cfg.vehicles_per_lane_km, horizon)
         elif cfg.insertion_rate:
             add_poisson_demand(ls, rng, edges, cfg.insertion_rate, horizon)
-        route: list[str] = []
-        travel = 0.0
-        for _ in range(EGO_ROUTE_MAX_LEGS):
-            leg = random_route(ls, rng, edges, route[-1] if route else None)
-            if leg is None:
-                break
-            route += leg[0] if not route else leg[0][1:]
-            travel += leg[1]
-            if travel >= EGO_ROUTE_MARGIN * (episode_s + history_steps * DT):
-                break
+        travel = EGO_ROUTE_MARGIN * (episode_s + history_steps * DT)
+        route = chained_route(ls, rng, edges, travel, EGO_ROUTE_MAX_LEGS)
         if not route:
             raise _Redraw(f"no route found for the ego in {ROUTE_TRIES} draws")
         add_vehicle(ls, EGO_ID, route, max(0.0, cfg.warmup_s - history_steps * DT - 1.0))

@@ -126,14 +126,14 @@ def random_route(
     return None
 
 
-def add_long_trip(
-    ls: Any, rng: np.random.Generator, edges: list[str], depart: float, travel_time: float
-) -> bool:
-    """Add vehicle `LONG_TRIP_ID` on random routes chained until their free-flow travel time
-    reaches `travel_time` (s), so that one vehicle spans the recorded window: the ego."""
+def chained_route(
+    ls: Any, rng: np.random.Generator, edges: list[str], travel_time: float, max_legs: int
+) -> list[str]:
+    """Random routes (`random_route`) chained end to start until their free-flow travel time
+    reaches `travel_time` (s) or `max_legs` legs; empty when not even one leg is found."""
     route: list[str] = []
     total = 0.0
-    for _ in range(LONG_TRIP_MAX_LEGS):
+    for _ in range(max_legs):
         leg = random_route(ls, rng, edges, route[-1] if route else None)
         if leg is None:
             break
@@ -141,6 +141,15 @@ def add_long_trip(
         total += leg[1]
         if total >= travel_time:
             break
+    return route
+
+
+def add_long_trip(
+    ls: Any, rng: np.random.Generator, edges: list[str], depart: float, travel_time: float
+) -> bool:
+    """Add vehicle `LONG_TRIP_ID` on a `chained_route` of `travel_time` (s), so that one
+    vehicle spans the recorded window: the ego."""
+    route = chained_route(ls, rng, edges, travel_time, LONG_TRIP_MAX_LEGS)
     if route:
         add_vehicle(ls, LONG_TRIP_ID, route, depart)
     return bool(route)
@@ -186,6 +195,7 @@ __all__ = [
     "add_long_trip",
     "add_poisson_demand",
     "add_vehicle",
+    "chained_route",
     "passenger_edges",
     "passenger_lane_km",
     "random_route",
