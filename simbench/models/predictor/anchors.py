@@ -85,6 +85,8 @@ def current_speeds(
                     break
         if seen < 2:
             continue
+        # In the history's own precision (training data is float32), as np.linalg.norm of
+        # the difference was: the anchors of every dataset stay what they were.
         dx = history[i, last, 0] - history[i, first, 0]
         dy = history[i, last, 1] - history[i, first, 1]
         out[q] = math.sqrt(dx * dx + dy * dy) / ((last - first) * dt)
