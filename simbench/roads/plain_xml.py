@@ -8,14 +8,16 @@ writes them and runs netconvert.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from simbench.io import atomic_write_bytes
+
+if TYPE_CHECKING:  # blocks builds on these types; the network type is only named here
+    from simbench.roads.blocks import PlainNetwork
 
 CROSSING_WIDTH = 4.0  # metres, a pedestrian crossing's default width
 
@@ -86,28 +88,11 @@ class Roundabout:
     edges: tuple[str, ...]
 
 
-class PlainPieces(Protocol):
-    """What `write_plain_xml` reads: every piece of one network (`blocks.PlainNetwork`)."""
-
-    @property
-    def nodes(self) -> Iterable[PlainNode]: ...
-    @property
-    def edges(self) -> Iterable[PlainEdge]: ...
-    @property
-    def crossings(self) -> Iterable[Crossing]: ...
-    @property
-    def roundabouts(self) -> Iterable[Roundabout]: ...
-    @property
-    def connections(self) -> Iterable[Connection]: ...
-    @property
-    def forbidden(self) -> Iterable[Forbidden]: ...
-
-
 def _fmt(points: np.ndarray) -> str:
     return " ".join(f"{x:.3f},{y:.3f}" for x, y in points)
 
 
-def write_plain_xml(network: PlainPieces, workdir: Path, stem: str) -> dict[str, Path]:
+def write_plain_xml(network: PlainNetwork, workdir: Path, stem: str) -> dict[str, Path]:
     """Write `stem`.nod.xml, .edg.xml and (for lane connections, forbidden turns and
     crossings) .con.xml into `workdir`.
 
@@ -159,7 +144,6 @@ __all__ = [
     "Forbidden",
     "PlainEdge",
     "PlainNode",
-    "PlainPieces",
     "Roundabout",
     "write_plain_xml",
 ]
