@@ -131,12 +131,35 @@ def from_dict(cls: type[C], data: dict[str, Any], prefix: str = "") -> C:
         raise ConfigError(f"{prefix or cls.__name__}: {exc}") from None
 
 
+OMIT_DEFAULT = "omit_default"
+ADDED_FIELD = types.MappingProxyType({OMIT_DEFAULT: True})
+"""Metadata of a dataclass field added after configs were recorded, as in
+``field(default_factory=X, metadata=ADDED_FIELD)``: `to_dict` leaves it out while it holds its
+default, so the fingerprints of datasets and the recipes of trained models made before it
+existed stay the same."""
+
+
+def _is_omitted_default(config: Any, f: dataclasses.Field) -> bool:
+    if not f.metadata.get(OMIT_DEFAULT):
+        return False
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+    else:
+        default = f.default_factory()  # type: ignore[misc]
+    return getattr(config, f.name) == default
+
+
 def to_dict(config: Any) -> dict[str, Any]:
-    """The fully resolved config as plain TOML/JSON-compatible values (tuples -> lists)."""
+    """The fully resolved config as plain TOML/JSON-compatible values (tuples -> lists).
+    Fields with `ADDED_FIELD` metadata are left out while they hold their default."""
 
     def plain(v: Any) -> Any:
         if dataclasses.is_dataclass(v):
-            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            return {
+                f.name: plain(getattr(v, f.name))
+                for f in dataclasses.fields(v)
+                if not _is_omitted_default(v, f)
+            }
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
         if isinstance(v, dict):
