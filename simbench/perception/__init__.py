@@ -6,7 +6,7 @@ Usage::
     corruptor = Corruptor(config, num_points, bev)
     corruptor.reset(rng, road_map)            # once per scene
     obs = corruptor.corrupt(patch, rng, agents)  # once per frame
-    image = rasterize(obs, bev)                # (5, H, W) uint8
+    image = rasterize(obs, bev)                # (5, H, W) uint8; (6, H, W) with [noise.cue]
 """
 
 from simbench.perception.config import (
@@ -14,16 +14,20 @@ from simbench.perception.config import (
     Effects,
     NoiseConfig,
     RigidNoise,
+    SensorCue,
     TemporalNoise,
+    VaryNoise,
     WhiteNoise,
 )
 from simbench.perception.corruptor import Corruptor
 from simbench.perception.kernels import KERNELS
+from simbench.perception.law import LAW_COLUMNS
 from simbench.perception.observation import Observation
-from simbench.perception.raster import NUM_CHANNELS, raster_shape, rasterize
+from simbench.perception.raster import NUM_CHANNELS, raster_channels, raster_shape, rasterize
 
 __all__ = [
     "KERNELS",
+    "LAW_COLUMNS",
     "NUM_CHANNELS",
     "AlongLineNoise",
     "Corruptor",
@@ -31,8 +35,11 @@ __all__ = [
     "NoiseConfig",
     "Observation",
     "RigidNoise",
+    "SensorCue",
     "TemporalNoise",
+    "VaryNoise",
     "WhiteNoise",
+    "raster_channels",
     "raster_shape",
     "rasterize",
 ]

@@ -26,6 +26,13 @@ over the *world* element's arclength when a `RoadMap` is given to `reset`, so co
 frames see the same field where they overlap. Without a road map the arclength is measured
 along each clipped piece from its first point, so the field slides with the clip boundary.
 
+5. Varied conditions (``[noise.vary]``, `simbench.perception.law`): the law (amplitude factor
+on A_i, ℓ, σ_w, miss probability) is drawn at `reset` per scene, or per world element (from a
+per-scene seed and the element's source index, so it does not depend on the order elements
+appear in) and stays fixed for the scene; Σ_true above holds per element with its own law, and
+`Observation.law` records it. With ``[noise.cue]`` the observation also carries each point's
+return strength (`SensorCue`), drawn by the rasteriser as an extra channel.
+
 Non-Gaussian effects, applied afterwards and not described by Σ_true: range limit and occlusion
 (per point, on the ground-truth geometry), misses (whole elements), truncation (a contiguous
 sub-range stays visible), false positives (smooth random curves of a random class, with the
@@ -43,6 +50,15 @@ from simbench.errors import ConfigError, DataError
 from simbench.geometry import ego_to_world
 from simbench.perception.config import NUM_CLASSES, NoiseConfig
 from simbench.perception.field import AlongLineField
+from simbench.perception.law import (
+    AMPLITUDE,
+    LAW_UNIFORMS,
+    LENGTH_SCALE,
+    MISS_PROB0,
+    WHITE_SIGMA,
+    draw_laws,
+    fixed_law,
+)
 from simbench.perception.observation import Observation
 from simbench.perception.visibility import check_boxes, occluded, occluders
 from simbench.roads.patch import BevRange, MapPatch
@@ -80,6 +96,10 @@ class Corruptor:
         self._world_map: RoadMap | None = None
         self._confusion = config.effects.confusion_matrix()
         self._confuse = not np.array_equal(self._confusion, np.eye(NUM_CLASSES))
+        self._vary = config.vary.enabled
+        self._scene_law: np.ndarray | None = None  # (4,), per = "scene"
+        self._law_seed: int | None = None  # per = "element": laws from (seed, source index)
+        self._element_laws: dict[int, np.ndarray] = {}
 
     # --- scene lifecycle --------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, road_map: RoadMap | None = None) -> None:
@@ -88,6 +108,8 @@ class Corruptor:
         come from; the along-line field is then parametrised by world arclength."""
         self._field.reset()
         self._rigid_state = self._rigid_std * rng.standard_normal(3)
+        if self._vary:
+            self._draw_scene_law(rng)
         if road_map is None:
             self._world = None
             return
@@ -100,6 +122,37 @@ class Corruptor:
         lengths = np.array([e.length for e in els], np.float64)
         closed = np.array([e.closed for e in els], bool)
         self._world = (geoms, lengths, closed)
+
+    def _draw_scene_law(self, rng: np.random.Generator) -> None:
+        """This scene's law (per = "scene") or the seed of its element laws (per = "element")."""
+        self._element_laws = {}
+        if self.config.vary.per == "scene":
+            self._scene_law = draw_laws(self.config, rng.random((1, LAW_UNIFORMS)))[0]
+            self._field.length_scale = float(self._scene_law[LENGTH_SCALE])
+        else:
+            self._law_seed = int(rng.integers(0, 2**63 - 1))
+
+    def _element_law(self, source: int) -> np.ndarray:
+        law = self._element_laws.get(source)
+        if law is None:
+            seq = np.random.SeedSequence(self._law_seed, spawn_key=(source,))
+            u = np.random.default_rng(seq).random((1, LAW_UNIFORMS))
+            law = self._element_laws[source] = draw_laws(self.config, u)[0]
+        return law
+
+    def laws(self, patch: MapPatch) -> np.ndarray:
+        """(K, 4) float64, the law (`simbench.perception.law.LAW_COLUMNS`) each element of
+        `patch` is perceived under in this scene; without varied conditions the fixed law."""
+        k = len(patch)
+        if not self._vary:
+            return np.tile(fixed_law(self.config), (k, 1))
+        if self._scene_law is None and self._law_seed is None:
+            raise DataError(
+                "Corruptor.reset must start the scene before corrupt when noise.vary is on"
+            )
+        if self.config.vary.per == "scene":
+            return np.tile(self._scene_law, (k, 1))
+        return np.array([self._element_law(int(i)) for i in patch.source_index]).reshape(k, -1)
 
     def corrupt(
         self,
@@ -127,6 +180,9 @@ class Corruptor:
         k = len(patch)
         fp_gt, fp_cls = self._false_positive_curves(rng)
         f = len(fp_gt)
+        law = None
+        if self._vary:
+            law = np.concatenate([self.laws(patch), self._false_positive_laws(f, rng)])
         truth = np.concatenate([patch.points, fp_gt])
         classes = np.concatenate([patch.classes, fp_cls])
         closed = np.concatenate([patch.closed, np.zeros(f, bool)])
@@ -135,23 +191,26 @@ class Corruptor:
         s = np.concatenate([s, _chord_arclength(fp_gt)])
         period = np.concatenate([period, np.full(f, np.inf)])
         keys = [*_keys(patch), *([None] * f)]  # false positives carry no temporal state
-        cov, jac, noise = self._gaussian(truth, closed, s, period, keys, r, rng)
+        cov, jac, noise = self._gaussian(truth, closed, s, period, keys, r, rng, law)
 
         dist = np.linalg.norm(truth, axis=-1)
         visible = (dist <= eff.range_limit) & self._in_bev(truth)
         if len(boxes):
             visible &= ~occluded(truth, boxes)
         keep = np.ones(len(truth), bool)
-        if eff.miss_prob0 > 0.0 or eff.miss_prob1 > 0.0:
+        varied_miss = law is not None and self.config.vary.miss_prob0 is not None
+        if eff.miss_prob0 > 0.0 or eff.miss_prob1 > 0.0 or varied_miss:
             near = np.where(visible[:k], dist[:k], np.inf).min(1, initial=np.inf)
             near = np.where(np.isfinite(near), near, 0.0)
-            p_miss = np.clip(eff.miss_prob0 + eff.miss_prob1 * near, 0.0, 1.0)
+            miss0 = law[:k, MISS_PROB0] if law is not None else eff.miss_prob0
+            p_miss = np.clip(miss0 + eff.miss_prob1 * near, 0.0, 1.0)
             keep[:k] = rng.random(k) >= p_miss
         if eff.truncation_prob > 0.0:
             visible[:k] &= self._truncation_window(k, n, rng)
         if self._confuse:
             classes[:k] = self._confused(classes[:k], rng)
         keep &= visible.any(1)
+        strength = self._strength(truth, law)[keep] if self.config.cue.enabled else None
 
         return Observation(
             classes=classes[keep].astype(np.int64),
@@ -166,7 +225,39 @@ class Corruptor:
             ego_pose=np.asarray(patch.ego_pose, np.float64).copy(),
             range_limit=float(eff.range_limit),
             occluders=boxes,
+            law=None if law is None else law[keep],
+            strength=strength,
         )
+
+    def _false_positive_laws(self, f: int, rng: np.random.Generator) -> np.ndarray:
+        """(F, 4) laws of this frame's false positives: the scene's, or fresh draws per element."""
+        if self.config.vary.per == "scene":
+            return np.tile(self._scene_law, (f, 1))
+        if f == 0:
+            return np.zeros((0, len(fixed_law(self.config))))
+        return draw_laws(self.config, rng.random((f, LAW_UNIFORMS)))
+
+    def _point_sigma(self, gt: np.ndarray, law: np.ndarray | None) -> np.ndarray:
+        """(M, N) RMS per-coordinate spread of white + along-line noise at each point, m."""
+        cfg = self.config
+        var = np.zeros(gt.shape[:2])
+        if cfg.along_line.enabled:
+            al = cfg.along_line
+            dist = np.sqrt((gt * gt).sum(-1))
+            sig_t = al.sigma_tangent0 + al.sigma_tangent1 * dist
+            sig_n = al.sigma_normal0 + al.sigma_normal1 * dist
+            amp = 1.0 if law is None else law[:, AMPLITUDE, None]
+            var += 0.5 * (sig_t * sig_t + sig_n * sig_n) * amp * amp
+        if cfg.white.enabled:
+            white = cfg.white.sigma if law is None else law[:, WHITE_SIGMA, None]
+            var += white * white
+        return np.sqrt(var)
+
+    def _strength(self, gt: np.ndarray, law: np.ndarray | None) -> np.ndarray:
+        """(M, N) return strength in (0, 1], see `SensorCue`."""
+        sigma = self._point_sigma(gt, law)
+        ref = self.config.cue.reference_sigma
+        return np.where(sigma > 0.0, np.minimum(1.0, ref / np.maximum(sigma, 1e-300)), 1.0)
 
     # --- Gaussian components ----------------------------------------------------------------
     def _rigid_error(self, rng: np.random.Generator) -> np.ndarray:
@@ -187,8 +278,10 @@ class Corruptor:
         keys: list[tuple[int, int] | None],
         r: np.ndarray,
         rng: np.random.Generator,
+        law: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Noise and its exact covariance for ground-truth lines `gt` (M, N, 2).
+        """Noise and its exact covariance for ground-truth lines `gt` (M, N, 2); `law` (M, 4)
+        the varied law of each line (None: the config's).
 
         Returns cov (M, 2N, 2N), rigid Jacobian (M, 2N, 3), noise (M, N, 2).
         """
@@ -196,8 +289,12 @@ class Corruptor:
         cfg = self.config
         noise = np.zeros((m, n, 2))
         if cfg.along_line.enabled and m:
-            z, corr = self._field.sample(s, period, rng, keys)
+            per_element = law is not None and cfg.vary.per == "element"
+            ell = law[:, LENGTH_SCALE] if per_element else None
+            z, corr = self._field.sample(s, period, rng, keys, ell)
             amp = self._amplitudes(gt, closed)  # (M, N, 2, 2)
+            if law is not None:
+                amp *= law[:, AMPLITUDE, None, None, None]
             noise += amp[..., 0] * z[..., :1] + amp[..., 1] * z[..., 1:]
             # Σ_GP[(i,a),(j,b)] = K_ij (A_i A_jᵀ)_ab: the Gram matrix of the flattened columns
             # times K expanded to 2 × 2 blocks (a contiguous product, not a 5-D broadcast).
@@ -208,7 +305,12 @@ class Corruptor:
             cov *= expanded.reshape(m, 2 * n, 2 * n)
         else:
             cov = np.zeros((m, 2 * n, 2 * n))
-        if cfg.white.enabled and cfg.white.sigma > 0.0:
+        if law is not None and cfg.white.enabled and cfg.vary.white_sigma is not None:
+            sigma = law[:, WHITE_SIGMA]
+            noise += sigma[:, None, None] * rng.standard_normal((m, n, 2))
+            diag = np.arange(2 * n)
+            cov[:, diag, diag] += (sigma * sigma)[:, None]
+        elif cfg.white.enabled and cfg.white.sigma > 0.0:
             noise += cfg.white.sigma * rng.standard_normal((m, n, 2))
             diag = np.arange(2 * n)
             cov[:, diag, diag] += cfg.white.sigma**2

@@ -34,10 +34,11 @@ _STILL = 1e-9  # metres; samples closer than this to the stored ones count as no
 class AlongLineField:
     """Latent (tangent, normal) field values per element, with temporal state.
 
-    kernel / length_scale: see `simbench.perception.kernels.correlation`.
+    kernel / length_scale: see `simbench.perception.kernels.correlation`; `sample` may
+        override ℓ per element (varied conditions).
     rho: AR(1) coefficient per frame in [0, 1); 0 keeps no state.
 
-    The state is stored per frame as one batch of arrays (s, field, K, chol(K), period);
+    The state is stored per frame as one batch of arrays (s, field, K, chol(K), period, ℓ);
     each element key points at its row in the batch of the frame it was last seen in, and
     a batch is dropped once no key points at it.
     """
@@ -73,15 +74,19 @@ class AlongLineField:
         if self._refs[frame] == 0:
             del self._refs[frame], self._batches[frame]
 
-    def correlation(self, s: np.ndarray, period: np.ndarray) -> np.ndarray:
-        """K + τI at the points `s` (M, N) of lines with `period` (M,): (M, N, N)."""
-        k = correlation(s, s, period, self.kernel, self.length_scale)
+    def correlation(
+        self, s: np.ndarray, period: np.ndarray, length_scale: np.ndarray | None = None
+    ) -> np.ndarray:
+        """K + τI at the points `s` (M, N) of lines with `period` (M,): (M, N, N); ℓ is
+        `length_scale` (M,) where given, else the field's."""
+        ell = self.length_scale if length_scale is None else length_scale
+        k = correlation(s, s, period, self.kernel, ell)
         k += NUGGET * np.eye(s.shape[1])
         return k
 
     def _gather(self, keys: Sequence[Hashable | None]) -> tuple[np.ndarray, list[np.ndarray]]:
         """Stored state of `keys`: (positions of the known keys (H,), [s, field, K, chol,
-        period, frame] stacked over them)."""
+        period, ℓ, frame] stacked over them)."""
         loc = [self._rows.get(k) if k is not None else None for k in keys]
         pos = np.array([i for i, x in enumerate(loc) if x is not None], np.int64)
         if len(pos) == 0:
@@ -102,6 +107,7 @@ class AlongLineField:
         period: np.ndarray,
         rng: np.random.Generator,
         keys: Sequence[Hashable | None] | None = None,
+        length_scale: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Draw the latent field at arclengths `s` for one frame.
 
@@ -109,6 +115,8 @@ class AlongLineField:
         keys: one hashable per element identifying it across frames, None for an element
             without temporal state (false positives); None for all: no state at all. A key
             may appear at most once per frame.
+        length_scale: (M,) float64, ℓ per element in metres (None: the field's own). An
+            element whose ℓ differs from its stored state's restarts (no joint law).
         Returns z: (M, N, 2) float64, (tangent, normal) latent values, and the latent
         correlation K + τI: (M, N, N), so that z[m, :, c] ~ N(0, K[m]) exactly.
         """
@@ -124,12 +132,15 @@ class AlongLineField:
         k_nn = np.empty((m, n, n))
         chol = np.empty((m, n, n))
         still = np.zeros(m, bool)
+        ell = np.full(m, self.length_scale) if length_scale is None else length_scale
+        ell = np.asarray(ell, np.float64)
         if len(pos):
             # A ring whose period changed (closed pieces measured without a road map) has no
-            # joint law with its past samples: it restarts.
+            # joint law with its past samples: it restarts; so does a changed ℓ.
             usable = np.isclose(old[4], period[pos], rtol=1e-9, atol=0.0)
+            usable &= old[5] == ell[pos]
             pos = pos[usable]
-            s_o, f_o, k_o, chol_o, _, frame_o = (a[usable] for a in old)
+            s_o, f_o, k_o, chol_o, _, _, frame_o = (a[usable] for a in old)
         if len(pos):
             # Elements whose samples did not move keep their arclengths, K, factor and field.
             same = np.abs(s_o - s[pos]).max(1) < _STILL
@@ -139,7 +150,8 @@ class AlongLineField:
             chol[pos[same]] = chol_o[same]
         moved = ~still
         if moved.any():
-            k_nn[moved] = self.correlation(s[moved], period[moved])
+            ell_moved = None if length_scale is None else ell[moved]
+            k_nn[moved] = self.correlation(s[moved], period[moved], ell_moved)
             chol[moved] = np.linalg.cholesky(k_nn[moved])
         z = chol @ rng.standard_normal((m, n, 2))
         if not temporal:
@@ -149,12 +161,13 @@ class AlongLineField:
             shift = ~same
             if shift.any():
                 p = pos[shift]
+                ell_p = self.length_scale if length_scale is None else ell[p]
                 g[shift] = self._conditional(
-                    s_o[shift], f_o[shift], chol_o[shift], s[p], period[p], k_nn[p], rng
+                    s_o[shift], f_o[shift], chol_o[shift], s[p], period[p], k_nn[p], rng, ell_p
                 )
             r = (self.rho ** (self._frame - frame_o))[:, None, None]
             z[pos] = r * g + np.sqrt(1.0 - r * r) * z[pos]
-        self._store(keys, (s, z.copy(), k_nn, chol, period.astype(np.float64)))
+        self._store(keys, (s, z.copy(), k_nn, chol, period.astype(np.float64), ell))
         return z, k_nn
 
     def _store(self, keys: Sequence[Hashable | None], batch: tuple[np.ndarray, ...]) -> None:
@@ -179,16 +192,17 @@ class AlongLineField:
         period: np.ndarray,
         k_nn: np.ndarray,
         rng: np.random.Generator,
+        length_scale: float | np.ndarray,
     ) -> np.ndarray:
         """Previous-frame field at `s_n` given its stored values `f_o` at `s_o`.
 
         The joint [[K_oo, K_on], [K_no, K_nn]] has the Cholesky factor [[L11, 0], [L21, L22]]
         with L11 the stored factor of K_oo, L21 = K_no L11⁻ᵀ and L22 = chol(K_nn − L21 L21ᵀ);
         the exact conditional draw is g = L21 L11⁻¹ f_o + L22 η. Shapes: s_o, s_n (H, N);
-        f_o (H, N, 2); chol_o, k_nn (H, N, N); returns (H, N, 2).
+        f_o (H, N, 2); chol_o, k_nn (H, N, N); length_scale: ℓ, one or (H,); returns (H, N, 2).
         """
         n = s_n.shape[1]
-        k_on = correlation(s_o, s_n, period, self.kernel, self.length_scale)
+        k_on = correlation(s_o, s_n, period, self.kernel, length_scale)
         x = np.linalg.solve(chol_o, np.concatenate([k_on, f_o], axis=2))
         l21 = np.swapaxes(x[:, :, :n], 1, 2)
         l22 = np.linalg.cholesky(k_nn - l21 @ x[:, :, :n])

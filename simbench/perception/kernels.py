@@ -13,7 +13,7 @@ import numpy as np
 
 from simbench.registry import Registry
 
-Kernel = Callable[[np.ndarray, float], np.ndarray]
+Kernel = Callable[[np.ndarray, float | np.ndarray], np.ndarray]  # ℓ broadcasts against d
 
 KERNELS: Registry[Kernel] = Registry("noise kernel")
 
@@ -44,11 +44,12 @@ def correlation(
     s_b: np.ndarray,
     period: np.ndarray,
     kernel: str,
-    length_scale: float,
+    length_scale: float | np.ndarray,
 ) -> np.ndarray:
     """Correlation matrices between arclength samples of a batch of lines.
 
     s_a: (M, P) and s_b: (M, Q) float64, arclength, metres.
+    length_scale: ℓ metres, one for all lines or (M,) one per line (varied conditions).
     period: (M,) float64, the ring circumference for closed lines, `inf` for open ones.
         On rings the distance is the chord (P/π)|sin(πΔs/P)| of the circle of circumference
         P, which keeps every kernel positive definite (it is a Euclidean distance in R²) and
@@ -61,6 +62,13 @@ def correlation(
     if ring.any():
         p = period[ring][:, None, None]
         ds[ring] = (p / np.pi) * np.abs(np.sin(np.pi * ds[ring] / p))
-    if length_scale == 0.0:
-        return (ds < 1e-9).astype(np.float64)
-    return KERNELS.get(kernel)(ds, length_scale)
+    if np.ndim(length_scale) == 0:
+        if length_scale == 0.0:
+            return (ds < 1e-9).astype(np.float64)
+        return KERNELS.get(kernel)(ds, length_scale)
+    ell = np.asarray(length_scale, np.float64)
+    out = (ds < 1e-9).astype(np.float64)  # the ℓ = 0 lines keep the white-noise limit
+    pos = ell > 0.0
+    if pos.any():
+        out[pos] = KERNELS.get(kernel)(ds[pos], ell[pos][:, None, None])
+    return out

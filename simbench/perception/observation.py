@@ -9,6 +9,8 @@ import numpy as np
 
 from simbench.errors import DataError
 
+_OPTIONAL = ("law", "strength")
+
 
 @dataclass(frozen=True, eq=False)
 class Observation:
@@ -34,6 +36,12 @@ class Observation:
     range_limit: metres, the perception range used for `visible`.
     occluders: (A, 5) float64, the agent boxes [x, y, yaw, length, width] (ego frame) that
         occluded the view; (0, 5) when occlusion is off.
+    law: (M, 4) float64 or None, the noise law each element was perceived under
+        (`simbench.perception.law.LAW_COLUMNS`: amplitude, ℓ m, σ_w m, miss_prob0); only
+        with varied conditions (``[noise.vary]``). Ground truth about the noise, like `cov`:
+        never an input of a mapper.
+    strength: (M, N) float64 in (0, 1] or None, each point's return strength (the sensor's
+        cue, ``[noise.cue]``), drawn into the raster's cue channel.
 
     The exactness contract covers the Gaussian part only: for a kept ground-truth element k,
     points[k] − patch.points[gt_index[k]] ~ N(0, cov[k]) exactly. Range limit, occlusion,
@@ -52,6 +60,8 @@ class Observation:
     ego_pose: np.ndarray
     range_limit: float
     occluders: np.ndarray
+    law: np.ndarray | None = None
+    strength: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m, n = self.points.shape[:2] if self.points.ndim == 3 else (-1, -1)
@@ -67,6 +77,10 @@ class Observation:
             "rigid_cov": (3, 3),
             "ego_pose": (3,),
         }
+        if self.law is not None:
+            expected["law"] = (m, 4)
+        if self.strength is not None:
+            expected["strength"] = (m, n)
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
             if got != shape:
@@ -91,8 +105,13 @@ class Observation:
 
     # --- persistence: plain numpy arrays, no pickle -------------------------------------
     def to_arrays(self, prefix: str = "obs/") -> dict[str, np.ndarray]:
-        """Every field as a numpy array under `prefix` + field name (`range_limit` as (1,))."""
-        out = {f"{prefix}{f.name}": np.asarray(getattr(self, f.name)) for f in fields(self)}
+        """Every field as a numpy array under `prefix` + field name (`range_limit` as (1,));
+        the optional `law` and `strength` only when present."""
+        out = {
+            f"{prefix}{f.name}": np.asarray(getattr(self, f.name))
+            for f in fields(self)
+            if getattr(self, f.name) is not None
+        }
         out[f"{prefix}range_limit"] = np.array([self.range_limit], np.float64)
         return out
 
@@ -103,6 +122,8 @@ class Observation:
         for f in fields(cls):
             key = f"{prefix}{f.name}"
             if key not in arrays:
+                if f.name in _OPTIONAL:
+                    continue
                 raise DataError(f"observation arrays lack {key!r}")
             kwargs[f.name] = np.asarray(arrays[key])
         kwargs["range_limit"] = float(kwargs["range_limit"].reshape(-1)[0])

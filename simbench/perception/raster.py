@@ -1,8 +1,11 @@
-"""The BEV sensor raster: an `Observation` drawn as a (5, H, W) uint8 image.
+"""The BEV sensor raster: an `Observation` drawn as a (C, H, W) uint8 image, C = 5 or 6.
 
 Channels: 0–3 one per `MapClass` (divider, ped_crossing, boundary, centerline), the visible
 segments of each element drawn as lines; 4 the visibility mask (inside the BEV, within the
-perception range and not shadowed by an occluder).
+perception range and not shadowed by an occluder); 5, only when the observation carries a
+return strength (``[noise.cue]``), the cue: the same visible segments of every class drawn
+with intensity round(255 · strength), each segment at the mean strength of its two end points
+(where lines overlap, the element drawn last wins; 0 off the lines).
 
 Orientation (forward is up, left is left): row 0 is the front edge x = x_max, rows go
 backwards in x; column 0 is the left edge y = y_max, columns go rightwards (decreasing y).
@@ -18,13 +21,20 @@ from PIL import Image, ImageDraw
 
 from simbench.config import check_range
 from simbench.errors import ConfigError
-from simbench.perception.config import NUM_CLASSES
+from simbench.perception.config import NUM_CLASSES, NoiseConfig
 from simbench.perception.observation import Observation
 from simbench.perception.visibility import shadow_polygons
 from simbench.roads.patch import BevRange
 
 NUM_CHANNELS = NUM_CLASSES + 1
+"""Channels of a raster without the cue (the classes and the visibility mask)."""
 VISIBILITY_CHANNEL = NUM_CLASSES
+CUE_CHANNEL = NUM_CLASSES + 1
+
+
+def raster_channels(noise: NoiseConfig) -> int:
+    """Channels of the rasters of observations made under `noise`: 5, or 6 with the cue."""
+    return NUM_CHANNELS + int(noise.cue.enabled)
 
 
 def raster_shape(bev: BevRange, resolution: float = 0.3) -> tuple[int, int]:
@@ -46,7 +56,8 @@ def to_pixels(points: np.ndarray, bev: BevRange, resolution: float = 0.3) -> np.
 def rasterize(
     obs: Observation, bev: BevRange, resolution: float = 0.3, line_width: int = 2
 ) -> np.ndarray:
-    """Draw `obs` into a (5, H, W) uint8 raster (0 or 255), see the module docstring.
+    """Draw `obs` into a (C, H, W) uint8 raster, see the module docstring: C = 5 (values 0
+    or 255), or 6 when `obs.strength` is given (the cue channel, 0–255).
 
     Only visible points are drawn: consecutive visible points are joined, an isolated
     visible point becomes a dot of `line_width` pixels.
@@ -71,11 +82,42 @@ def rasterize(
             draws[cls].ellipse((u - radius, v - radius, u + radius, v + radius), fill=255)
         else:
             draws[cls].line(pix[k, a:b].ravel().tolist(), fill=255, width=line_width, joint="curve")
-    out = np.empty((NUM_CHANNELS, h, w), np.uint8)
+    runs = list(zip(elem.tolist(), start.tolist(), end.tolist()))
+    channels = NUM_CHANNELS if obs.strength is None else NUM_CHANNELS + 1
+    out = np.empty((channels, h, w), np.uint8)
     for c, layer in enumerate(layers):
         out[c] = np.asarray(layer)
     out[VISIBILITY_CHANNEL] = visibility_mask(obs, bev, resolution)
+    if obs.strength is not None:
+        out[CUE_CHANNEL] = _cue(obs, pix, runs, (h, w), line_width)
     return out
+
+
+def _cue(
+    obs: Observation,
+    pix: np.ndarray,
+    runs: list[tuple[int, int, int]],
+    shape: tuple[int, int],
+    line_width: int,
+) -> np.ndarray:
+    """(H, W) uint8, the visible runs (element, start, end) drawn at their return strength."""
+    h, w = shape
+    layer = Image.new("L", (w, h), 0)
+    draw = ImageDraw.Draw(layer)
+    radius = 0.5 * (line_width - 1)
+    strength = np.clip(obs.strength, 0.0, 1.0)
+    level = np.rint(255.0 * strength).astype(np.int64).tolist()
+    seg = np.rint(127.5 * (strength[:, 1:] + strength[:, :-1])).astype(np.int64).tolist()
+    pts = pix.tolist()
+    for k, a, b in runs:
+        if b - a == 1:
+            u, v = pts[k][a]
+            draw.ellipse((u - radius, v - radius, u + radius, v + radius), fill=level[k][a])
+            continue
+        line, fills = pts[k], seg[k]
+        for i in range(a, b - 1):
+            draw.line((*line[i], *line[i + 1]), fill=fills[i], width=line_width)
+    return np.asarray(layer)
 
 
 def visibility_mask(obs: Observation, bev: BevRange, resolution: float = 0.3) -> np.ndarray:
