@@ -60,6 +60,10 @@ def _format_inspect(r: dict[str, Any]) -> str:
                 f"  {lo:4.0f}-{hi:<4.0f}  {row['points']:9d} {row['mean_m']:8.3f} "
                 f"{row['p95_m']:8.3f} {row['predicted_rms_m']:8.3f}"
             )
+    if r.get("laws"):
+        lines.append("drawn noise laws (distinct, each scene's first keyframe): min / median / max")
+        for name, (lo, mid, hi) in r["laws"].items():
+            lines.append(f"  {name:13s} {lo:8.3f} {mid:8.3f} {hi:8.3f}")
     e = r["exactness"]
     if e["elements"] == 0:
         lines.append(

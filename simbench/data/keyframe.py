@@ -40,6 +40,12 @@ FIELDS: dict[str, tuple[type, tuple[str | int, ...]]] = {
     "agents_track_index": (np.int64, ("A",)),
     "ego_agent_index": (np.int64, ()),
 }
+# Fields written only when present (datasets made without them keep their bytes): the noise
+# law of each GT and each observed element, with varied conditions ([noise.vary]).
+OPTIONAL_FIELDS: dict[str, tuple[type, tuple[str | int, ...]]] = {
+    "gt_law": (np.float64, ("K", 4)),
+    "obs_law": (np.float64, ("M", 4)),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +75,11 @@ class Keyframe:
     agents_size: (A, 2) float32, (length, width); agents_type: (A,) int64 `AgentType`;
     agents_track_index: (A,) int64, the agent's row in the scene's `Tracks`.
     ego_agent_index: which of the A agents is the ego.
+    gt_law: (K, 4) float64 or None, the noise law each GT element was perceived under (also
+        the missed ones) and obs_law: (M, 4) float64 or None, that of each observed element
+        (false positives included): columns `simbench.perception.law.LAW_COLUMNS` (amplitude
+        factor, ℓ m, σ_w m, miss_prob0). Present only for datasets with varied conditions; the
+        ground truth evaluation bins by, never a mapper input.
     """
 
     scene_index: int
@@ -96,10 +107,13 @@ class Keyframe:
     agents_type: np.ndarray
     agents_track_index: np.ndarray
     ego_agent_index: int
+    gt_law: np.ndarray | None = None
+    obs_law: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         dims: dict[str, int] = {}
-        for name, (dtype, shape) in FIELDS.items():
+        present = {k: v for k, v in OPTIONAL_FIELDS.items() if getattr(self, k) is not None}
+        for name, (dtype, shape) in {**FIELDS, **present}.items():
             value = np.asarray(getattr(self, name), dtype=dtype)
             if value.ndim != len(shape):
                 raise DataError(f"keyframe.{name} must have {len(shape)} dims, got {value.shape}")
@@ -131,8 +145,13 @@ class Keyframe:
         return self.gt_points.shape[1]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Every field as an array (scalars 0-d), keyed by field name."""
-        return {name: np.asarray(getattr(self, name), dtype=FIELDS[name][0]) for name in FIELDS}
+        """Every field as an array (scalars 0-d), keyed by field name; the optional fields
+        only when present."""
+        out = {name: np.asarray(getattr(self, name), dtype=FIELDS[name][0]) for name in FIELDS}
+        for name, (dtype, _) in OPTIONAL_FIELDS.items():
+            if getattr(self, name) is not None:
+                out[name] = np.asarray(getattr(self, name), dtype=dtype)
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, Any], where: str = "keyframe") -> Keyframe:
@@ -140,7 +159,8 @@ class Keyframe:
         missing = [name for name in FIELDS if name not in arrays]
         if missing:
             raise DataError(f"{where} lacks field {missing[0]!r}")
-        return cls(**{name: arrays[name] for name in FIELDS})
+        optional = {name: arrays[name] for name in OPTIONAL_FIELDS if name in arrays}
+        return cls(**{name: arrays[name] for name in FIELDS}, **optional)
 
     def replace(self, **changes: Any) -> Keyframe:
         return dataclasses.replace(self, **changes)

@@ -176,6 +176,8 @@ class ScenePipeline:
                     agents_type=agents.agent_type,
                     agents_track_index=agents.track_index,
                     ego_agent_index=agents.ego_index,
+                    gt_law=None if obs.law is None else corruptor.laws(patch),
+                    obs_law=obs.law,
                 )
             )
         return out

@@ -9,10 +9,13 @@ from typing import Any, overload
 
 import numpy as np
 
+from simbench.config import from_dict
 from simbench.data.keyframe import Keyframe
 from simbench.data.manifest import ShardRecord, load_manifest, shard_records
 from simbench.data.shard import ShardReader, file_sha256
 from simbench.errors import DataError
+from simbench.perception.config import NoiseConfig
+from simbench.perception.raster import raster_channels
 from simbench.roads.patch import BevRange
 
 MAX_OPEN_SHARDS = 16
@@ -47,6 +50,17 @@ class Dataset(Sequence[Keyframe]):
     @property
     def num_points(self) -> int:
         return int(self.config["patch"]["num_points"])
+
+    @property
+    def raster_channels(self) -> int:
+        """Channels C of the keyframes' (C, H, W) rasters: 5, or 6 with the sensor's cue
+        (from the manifest's noise table; without one, from the first keyframe)."""
+        noise = self.config.get("noise")
+        if isinstance(noise, dict):
+            return raster_channels(from_dict(NoiseConfig, noise, "noise"))
+        if len(self) == 0:
+            raise DataError(f"dataset {self.root} has no keyframes to read a raster from")
+        return int(self[0].raster.shape[0])
 
     @property
     def num_scenes(self) -> int:

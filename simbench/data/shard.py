@@ -4,7 +4,8 @@ A shard is an ordinary `.npz` (readable with `np.load(path, allow_pickle=False)`
 members are ``index/scene_index``, ``index/step`` (one entry per keyframe) and
 ``kf<k:05d>/<field>`` for keyframe k and every `Keyframe` field, except that the symmetric
 ``obs_cov`` (M, 2N, 2N) is stored as its upper triangle ``obs_cov_triu`` (M, 2N(2N+1)/2), row
-by row (`np.triu_indices` order), which halves the largest member. Each member is stored
+by row (`np.triu_indices` order), which halves the largest member. The optional fields
+(`OPTIONAL_FIELDS`) are members only for the keyframes that carry them. Each member is stored
 deflate-compressed with a fixed timestamp, so equal keyframes give equal bytes, and a single
 keyframe is read without decoding the rest of the shard.
 """
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simbench.data.keyframe import FIELDS, Keyframe
+from simbench.data.keyframe import FIELDS, OPTIONAL_FIELDS, Keyframe
 from simbench.errors import DataError
 
 # zlib level 1: within a few percent of level 6 on these arrays and several times faster.
@@ -149,6 +150,10 @@ class ShardReader:
         if not 0 <= k < len(self):
             raise IndexError(f"keyframe {k} out of range for shard {self.path} ({len(self)})")
         arrays = {name: self._read(member_name(k, name)) for name in FIELDS if name != "obs_cov"}
+        names = self._open().NameToInfo
+        for name in OPTIONAL_FIELDS:
+            if member_name(k, name) in names:
+                arrays[name] = self._read(member_name(k, name))
         packed = self._read(member_name(k, PACKED_COV))
         arrays["obs_cov"] = _unpack_cov(packed, arrays["gt_points"].shape[1])
         return Keyframe.from_arrays(arrays, where=f"shard {self.path} keyframe {k}")

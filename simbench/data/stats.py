@@ -12,6 +12,7 @@ from simbench.data.exactness import ExactnessCheck
 from simbench.data.keyframe import Keyframe
 from simbench.data.reader import Dataset
 from simbench.perception.config import NoiseConfig
+from simbench.perception.law import LAW_COLUMNS
 from simbench.roads.types import CLASS_NAMES
 
 RANGE_BIN_M = 5.0
@@ -66,6 +67,18 @@ class NoiseStats:
         return out
 
 
+def _law_summary(laws: list[np.ndarray]) -> dict[str, list[float]] | None:
+    """[min, median, max] of each law column over the distinct laws among the given (K, 4)
+    rows (one per scene, or one per road element); None without laws."""
+    if not laws:
+        return None
+    rows = np.unique(np.concatenate(laws), axis=0)
+    if len(rows) == 0:
+        return None
+    q = np.quantile(rows, [0.0, 0.5, 1.0], axis=0)
+    return {name: [float(v) for v in q[:, i]] for i, name in enumerate(LAW_COLUMNS)}
+
+
 def _counts() -> dict[str, Any]:
     zeros = dict.fromkeys(CLASS_NAMES, 0)
     return {
@@ -82,13 +95,20 @@ def inspect_dataset(ds: Dataset, progress: Callable[[int], None] | None = None) 
     """Read every keyframe of `ds` once and summarise it (a JSON-compatible dict): counts
     (per class; observed counts use the observed, possibly confused, class; misses are GT
     elements that no observation corrupts), noise statistics and the exactness self-check.
-    `progress(k)` is called after each keyframe."""
+    `progress(k)` is called after each keyframe. With varied conditions, ``laws`` gives
+    [min, median, max] of each law column over the distinct laws of the GT elements of each
+    scene's first keyframe (None otherwise)."""
     noise = from_dict(NoiseConfig, ds.config["noise"], "noise")
     counts = _counts()
     noise_stats = NoiseStats(ds.bev.radius)
     check = ExactnessCheck(ds.num_points, independent_frames=noise.rho == 0.0)
     nc = len(CLASS_NAMES)
+    laws: list[np.ndarray] = []
+    seen: set[int] = set()
     for kf in ds:
+        if kf.gt_law is not None and kf.scene_index not in seen:
+            laws.append(kf.gt_law)
+        seen.add(kf.scene_index)
         gt = np.bincount(kf.gt_classes, minlength=nc)
         real = ~kf.obs_false_positive
         obs = np.bincount(kf.obs_classes[real], minlength=nc)
@@ -114,4 +134,5 @@ def inspect_dataset(ds: Dataset, progress: Callable[[int], None] | None = None) 
         "counts": counts,
         "noise_vs_range": noise_stats.result(),
         "exactness": check.result().to_json(),
+        "laws": _law_summary(laws),
     }

@@ -54,7 +54,7 @@ def collate_keyframes(keyframes: Sequence[Keyframe]) -> dict[str, torch.Tensor |
     N points per element; H = 21 history and F = 30 future steps; all positions in each
     keyframe's ego frame (x forward, y left), metres.
 
-    raster            float32 (B, 5, H, W) in [0, 1]
+    raster            float32 (B, C, H, W) in [0, 1], C = 5, or 6 with the cue channel
     gt_classes        int64   (B, K), −1 where padded
     gt_points         float32 (B, K, N, 2)
     gt_closed         bool    (B, K)
@@ -76,6 +76,9 @@ def collate_keyframes(keyframes: Sequence[Keyframe]) -> dict[str, torch.Tensor |
     agents_mask       bool    (B, A)
     ego_agent_index   int64   (B,), the ego's row among the A agents
     frame_id          list[str] of B "<scene>-<step>" ids
+    gt_law            float64 (B, K, 4), obs_law float64 (B, M, 4): the noise law of each
+                      element (`simbench.perception.law.LAW_COLUMNS`), NaN where padded; only
+                      when every keyframe carries it (varied conditions). Not a mapper input.
 
     Padded entries are zero (False for masks) unless stated otherwise.
     """
@@ -88,6 +91,10 @@ def collate_keyframes(keyframes: Sequence[Keyframe]) -> dict[str, torch.Tensor |
         return _pad([getattr(kf, name) for kf in kfs], fill, dtype)
 
     raster = np.stack([kf.raster for kf in kfs]).astype(np.float32) / np.float32(255.0)
+    laws = {}
+    for name in ("gt_law", "obs_law"):
+        if all(getattr(kf, name) is not None for kf in kfs):
+            laws[name] = pad(name, np.nan, np.float64)
     return {
         "raster": torch.from_numpy(raster),
         "gt_classes": pad("gt_classes", -1, i64),
@@ -111,4 +118,5 @@ def collate_keyframes(keyframes: Sequence[Keyframe]) -> dict[str, torch.Tensor |
         "agents_mask": _mask([len(kf.agents_type) for kf in kfs]),
         "ego_agent_index": torch.tensor([kf.ego_agent_index for kf in kfs], dtype=torch.int64),
         "frame_id": [kf.frame_id for kf in kfs],
+        **laws,
     }
