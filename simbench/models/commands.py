@@ -183,12 +183,16 @@ def _load_run(run: str, device: str = "cpu") -> tuple[Any, Any, dict]:
 
 def _check_bev(run: str, config: Any, dataset: Any) -> None:
     """A mapper predicts in the BEV range it was trained on; on a dataset with another range
-    its outputs would be scored in the wrong metric frame, silently."""
+    its outputs would be scored in the wrong metric frame, silently. And it reads the raster
+    channels of its sensor (with or without the cue)."""
+    from simbench.models.mapper.config import check_raster_channels
+
     if config.model.bev != dataset.bev:
         raise ConfigError(
             f"mapper {run} was trained for the BEV range {config.model.bev}, the dataset "
             f"{dataset.root} has {dataset.bev}; use a dataset with the mapper's range"
         )
+    check_raster_channels(config.model, dataset.raster_channels, f"the dataset {dataset.root}")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:

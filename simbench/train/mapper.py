@@ -36,7 +36,12 @@ from torch.utils.data import ConcatDataset, DataLoader
 from simbench.config import to_dict
 from simbench.errors import ConfigError, DataError, InputFileError
 from simbench.io import atomic_write_bytes, atomic_write_json
-from simbench.models.mapper.config import MapperConfig, ModelConfig, mapper_config_from_dict
+from simbench.models.mapper.config import (
+    MapperConfig,
+    ModelConfig,
+    follow_raster_channels,
+    mapper_config_from_dict,
+)
 from simbench.models.mapper.losses import mapper_loss
 from simbench.models.mapper.model import Mapper, Proposals, count_parameters
 from simbench.train.checkpoint import (
@@ -237,6 +242,9 @@ def train_mapper(
     launch = current_launch()
     check_divisible(config.train.batch_size, launch, "train.batch_size")
     datasets = open_datasets(data)
+    config = follow_raster_channels(
+        config, [d.dataset.raster_channels for d in datasets], [f"dataset {d}" for d in data]
+    )
     spec = RunSpec(
         config=config,
         data=tuple(str(Path(d)) for d in data),

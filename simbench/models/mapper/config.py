@@ -6,11 +6,12 @@ every key is optional and unknown keys are errors that name the key.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from simbench.config import check_choice, check_range, from_dict, load_toml
+from simbench.config import check_choice, check_range, from_dict, load_toml, replace
 from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
 
@@ -25,6 +26,9 @@ class ModelConfig:
     rank: R, columns of the low-rank factor (lrpd; others ignore it).
     num_queries: instance queries (the most elements one frame can predict).
     in_channels / raster_height / raster_width: the BEV raster (C, H along x, W along y).
+        C is 5 (classes + visibility), or 6 when the data's sensor has the cue channel
+        (``[noise.cue]``); 0 follows the training data (resolved by `simbench train mapper`,
+        which records the number), and data with other rasters are refused.
     encoder_channels: output channels of the stride-2 stages (3 stages give 1/8 resolution).
     d_model / num_heads / num_layers / dim_feedforward / dropout: the transformer decoder.
     norm: "group" or "batch" normalisation in the encoder.
@@ -73,7 +77,7 @@ class ModelConfig:
             )
         check_range("model.num_classes", self.num_classes, 1, 64)
         check_range("model.num_queries", self.num_queries, 1, 1000)
-        check_range("model.in_channels", self.in_channels, 1, 64)
+        check_range("model.in_channels", self.in_channels, 0, 64)
         check_range("model.raster_height", self.raster_height, 8, 4096)
         check_range("model.raster_width", self.raster_width, 8, 4096)
         if not self.encoder_channels:
@@ -209,6 +213,41 @@ class MapperConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+def check_raster_channels(model: ModelConfig, channels: int, source: str) -> None:
+    """Refuse data whose rasters have `channels` channels for a mapper built for others
+    (`source` names the data in the one-line error)."""
+    if model.in_channels != channels:
+        raise ConfigError(
+            f"{source} has {_channels(channels)} rasters but the mapper reads "
+            f"{_channels(model.in_channels)} ones (model.in_channels = {model.in_channels}); "
+            "use data made with the mapper's sensor ([noise.cue] on or off)"
+        )
+
+
+def follow_raster_channels(
+    config: MapperConfig, channels: Sequence[int], sources: Sequence[str]
+) -> MapperConfig:
+    """`config` with ``model.in_channels = 0`` resolved to the training data's raster channels
+    (one number per dataset; they must agree), else checked against every dataset."""
+    if config.model.in_channels == 0 and channels:
+        first = channels[0]
+        for c, src in zip(channels, sources):
+            if c != first:
+                raise ConfigError(
+                    f"model.in_channels = 0 follows the data, but {sources[0]} has "
+                    f"{_channels(first)} rasters and {src} {_channels(c)} ones; train on data "
+                    "of one sensor"
+                )
+        return replace(config, model=replace(config.model, in_channels=first))
+    for c, src in zip(channels, sources):
+        check_raster_channels(config.model, c, src)
+    return config
+
+
+def _channels(c: int) -> str:
+    return f"{c}-channel" + (" (with the sensor cue)" if c == 6 else "")
+
+
 def mapper_config_from_dict(data: dict[str, Any]) -> MapperConfig:
     return from_dict(MapperConfig, data)
 
@@ -223,6 +262,8 @@ __all__ = [
     "MapperConfig",
     "ModelConfig",
     "TrainConfig",
+    "check_raster_channels",
+    "follow_raster_channels",
     "load_mapper_config",
     "mapper_config_from_dict",
 ]

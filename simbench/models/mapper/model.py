@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from simbench.errors import DataError
+from simbench.errors import ConfigError, DataError
 from simbench.models.mapper.config import ModelConfig
 from simbench.models.mapper.heads import distribution, num_extra
 
@@ -270,6 +270,11 @@ class Mapper(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        if cfg.in_channels == 0:
+            raise ConfigError(
+                "model.in_channels = 0 (follow the data) is resolved from the training data by "
+                "`simbench train mapper`; a mapper is built with its number of raster channels"
+            )
         self.cfg = cfg
         d, n, q = cfg.d_model, cfg.num_points, cfg.num_queries
         self.encoder = BevEncoder(cfg)
@@ -352,7 +357,8 @@ class Mapper(nn.Module):
         if raster.ndim != 4 or raster.shape[1] != self.cfg.in_channels:
             raise DataError(
                 f"mapper expects rasters (B, {self.cfg.in_channels}, H, W), got "
-                f"{tuple(raster.shape)}"
+                f"{tuple(raster.shape)}; a sensor with the cue channel ([noise.cue]) gives 6 "
+                "channels, one without it 5: use the mapper's sensor"
             )
         b = raster.shape[0]
         fmap = self.encoder(raster)
