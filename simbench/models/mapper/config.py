@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from simbench.config import check_choice, check_range, from_dict, load_toml, replace
+from simbench.config import ADDED_FIELD, check_choice, check_range, from_dict, load_toml, replace
 from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
 
@@ -44,6 +44,13 @@ class ModelConfig:
         low-rank part cannot grow without bound to explain mean errors.
     factor_init: standard deviation (m) of lrpd's initial factor entries (0: L starts at
         ≈ 0, a saddle of the NLL whose gradient in L vanishes there).
+    uncertainty_inputs: what the uncertainty head reads per point besides the decoder's point
+        features and the point's position. "trunk" (the default): nothing else. "sensor":
+        also the point's range from the ego (divided by the BEV radius), the raster's
+        visibility mask and its cue channel (the return strength, 0 without a cue channel),
+        each max-pooled over 7 × 7 pixels and sampled at the predicted point, the sensor's
+        own visibility flag of the point (proposal slots; 0 for learned queries), and the
+        query's class probabilities — all stop-gradient, so the trunk is trained as before.
     bev: the metric range the raster covers; point means are produced in it.
     """
 
@@ -67,6 +74,7 @@ class ModelConfig:
     factor_bound: float = 5.0
     factor_init: float = 0.0
     bev: BevRange = field(default_factory=BevRange)
+    uncertainty_inputs: Literal["trunk", "sensor"] = field(default="trunk", metadata=ADDED_FIELD)
 
     def __post_init__(self) -> None:
         check_range("model.num_points", self.num_points, 2, 200)
@@ -101,6 +109,7 @@ class ModelConfig:
         check_range("model.min_std", self.min_std, 1e-4, 10.0)
         check_range("model.factor_bound", self.factor_bound, 1e-3, 1e3)
         check_range("model.factor_init", self.factor_init, 0.0, 10.0)
+        check_choice("model.uncertainty_inputs", self.uncertainty_inputs, ("trunk", "sensor"))
         # Resolve the head name now so a typo fails at load time, naming the known heads.
         from simbench.models.mapper.heads import head_class
 

@@ -146,7 +146,9 @@ def matched_nll(
         if out.features is None:
             raise DataError("the faithful NLL needs the decoder features of the output")
         feats = out.features[mt.batch, mt.query].detach()
-        extra = model.uncertainty_raw(feats[None], out.points_norm[mt.batch, mt.query][None])[0]
+        sensor = None if out.sensor is None else out.sensor[mt.batch, mt.query][None]
+        points = out.points_norm[mt.batch, mt.query][None]
+        extra = model.uncertainty_raw(feats[None], points, sensor)[0]
     dist = model.density(mean, extra, kappa)
     per_element = -dist.log_prob(mt.target.flatten(-2))
     if cfg.beta_nll > 0:
