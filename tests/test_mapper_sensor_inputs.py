@@ -16,6 +16,7 @@ from simbench.config import to_dict
 from simbench.errors import ConfigError
 from simbench.models.mapper.config import ModelConfig, mapper_config_from_dict
 from simbench.models.mapper.model import Mapper
+from simbench.models.mapper.sensor_inputs import evidence_maps
 from simbench.roads.patch import BevRange
 from simbench.train.mapper import load_mapper_run
 from tests.test_mapper_train import CONFIG
@@ -58,7 +59,7 @@ def test_sensor_features_read_range_visibility_cue_and_class() -> None:
     norm = model.to_normalised(metres).reshape(1, 1, 3, 2)
     logits = torch.tensor([[[3.0, -3.0, 0.0, -9.0]]])
     seen = torch.tensor([[[1.0, 0.0, 1.0]]])
-    evidence = model._evidence_maps(raster)
+    evidence = evidence_maps(raster)
     feats = model.sensor_features(norm, logits, evidence, seen)[0, 0]
     assert feats.shape == (3, 4 + 4)
     expect_range = metres.norm(dim=-1) / bev.radius
@@ -70,8 +71,7 @@ def test_sensor_features_read_range_visibility_cue_and_class() -> None:
     torch.testing.assert_close(feats[:, 3], seen[0, 0])
     torch.testing.assert_close(feats[0, 4:], logits[0, 0].sigmoid())
     # Without the cue channel the cue reads 0; the features never carry gradient.
-    five = Mapper(ModelConfig(in_channels=5, uncertainty_inputs="sensor", **TINY))
-    assert (five._evidence_maps(raster[:, :5])[:, 1] == 0).all()
+    assert (evidence_maps(raster[:, :5])[:, 1] == 0).all()
     out = model(raster.requires_grad_(), None if not model.uses_proposals else _no_props())[-1]
     assert out.sensor is not None and not out.sensor.requires_grad
     assert out.extra.shape[-1] == model.n_extra

@@ -29,7 +29,8 @@ Architecture:
   per-point projection, so per-point scales and low-rank factors can both be local). With
   ``model.uncertainty_inputs = "sensor"`` each point's projection also reads its range, the
   raster's visibility and cue (return strength) around it, the sensor's visibility flag and
-  the query's class probabilities (`sensor_features`), all stop-gradient.
+  the query's class probabilities (`simbench.models.mapper.sensor_inputs`), all
+  stop-gradient.
 """
 
 from __future__ import annotations
@@ -45,11 +46,15 @@ from torch import nn
 from simbench.errors import ConfigError, DataError
 from simbench.models.mapper.config import ModelConfig
 from simbench.models.mapper.heads import distribution, num_extra
-from simbench.perception.raster import CUE_CHANNEL, VISIBILITY_CHANNEL
+from simbench.models.mapper.sensor_inputs import (
+    evidence_maps,
+    num_sensor_features,
+    seen_flags,
+    sensor_features,
+)
 
 _UNC_POINT_CHANNELS = 8  # per-point channels fed to the uncertainty head
 _CLASS_PRIOR = 5.0  # initial logit offset of a proposal's observed class (focal prior -4.6)
-_SENSOR_POOL = 7  # pixels: a predicted point reads the raster's evidence within ±3 pixels
 
 
 @dataclass
@@ -91,7 +96,8 @@ class MapperOutput:
     features: (B, Q, N, d) the decoder's point features the heads read (None once detached
         from the model, e.g. after `iterate_outputs`).
     sensor: (B, Q, N, 4 + C) the stop-gradient per-point sensor features the uncertainty
-        head read (`Mapper.sensor_features`), None unless ``uncertainty_inputs = "sensor"``.
+        head read (`simbench.models.mapper.sensor_inputs`); None unless
+        ``uncertainty_inputs = "sensor"``.
     """
 
     logits: torch.Tensor
@@ -309,7 +315,8 @@ class Mapper(nn.Module):
             self.prop_point = _mlp(3, d, d)
             self.prop_class = nn.Parameter(torch.full((c,), _CLASS_PRIOR))
         self.n_extra = num_extra(cfg.head, n, cfg.rank)
-        self.n_sensor = 4 + cfg.num_classes if cfg.uncertainty_inputs == "sensor" else 0
+        sensor = cfg.uncertainty_inputs == "sensor"
+        self.n_sensor = num_sensor_features(cfg.num_classes) if sensor else 0
         if self.n_extra > 0:
             self.unc_point = nn.Linear(d + 2 + self.n_sensor, _UNC_POINT_CHANNELS)
             self.unc_head = _mlp(n * _UNC_POINT_CHANNELS + d, d, self.n_extra)
@@ -371,7 +378,7 @@ class Mapper(nn.Module):
             )
         b = raster.shape[0]
         fmap = self.encoder(raster)
-        evidence = self._evidence_maps(raster) if self.n_sensor else None
+        evidence = evidence_maps(raster) if self.n_sensor else None
         x = (self.inst_content[:, None] + self.pt_content[None]).expand(b, -1, -1, -1)
         ref_logit = self.inst_ref[:, None] + self.pt_ref[None]  # (Q, N, 2), inverse-sigmoid space
         ref = torch.sigmoid(ref_logit).expand(b, -1, -1, -1)
@@ -382,7 +389,10 @@ class Mapper(nn.Module):
                     "this mapper seeds its queries from the observation: pass proposals"
                 )
             x, ref, class_prior = self._seed(x, ref, proposals)
-        seen = self._seen(proposals, b, x) if self.n_sensor else None
+        seen = None
+        if self.n_sensor:
+            visible = None if proposals is None else proposals.visible & proposals.mask[..., None]
+            seen = seen_flags(visible, b, self.cfg.num_queries, self.cfg.num_points, x)
         outputs = []
         last = len(self.layers) - 1
         for i, (layer, update) in enumerate(zip(self.layers, self.ref_update)):
@@ -445,28 +455,6 @@ class Mapper(nn.Module):
         extra = self.uncertainty_raw(x, points_norm, sensor)
         return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra, x, sensor)
 
-    def _evidence_maps(self, raster: torch.Tensor) -> torch.Tensor:
-        """(B, 2, H, W): the visibility mask and the cue channel (zeros without one), each
-        max-pooled over `_SENSOR_POOL` pixels so a point near its line reads the line's."""
-        vis = raster[:, VISIBILITY_CHANNEL : VISIBILITY_CHANNEL + 1]
-        if raster.shape[1] > CUE_CHANNEL:
-            cue = raster[:, CUE_CHANNEL : CUE_CHANNEL + 1]
-        else:
-            cue = torch.zeros_like(vis)
-        maps = torch.cat([vis, cue], dim=1)
-        return F.max_pool2d(maps, _SENSOR_POOL, stride=1, padding=_SENSOR_POOL // 2)
-
-    def _seen(self, proposals: Proposals | None, b: int, x: torch.Tensor) -> torch.Tensor:
-        """(B, Q, N): the sensor's visibility flag of each proposal slot's points, 0 for the
-        learned queries (and without proposals)."""
-        q, n = self.cfg.num_queries, self.cfg.num_points
-        seen = x.new_zeros(b, q, n)
-        if proposals is not None and proposals.classes.shape[1]:
-            m = min(proposals.classes.shape[1], q)
-            vis = proposals.visible[:, :m] & proposals.mask[:, :m, None]
-            seen[:, :m] = vis.to(x.dtype)
-        return seen
-
     def sensor_features(
         self,
         points_norm: torch.Tensor,
@@ -474,20 +462,10 @@ class Mapper(nn.Module):
         evidence: torch.Tensor,
         seen: torch.Tensor,
     ) -> torch.Tensor:
-        """Per-point sensor features (B, Q, N, 4 + C), stop-gradient: [range / BEV radius,
-        visibility mask, cue, sensor's visibility flag, class probabilities (C)], the two
-        raster channels read from `evidence` (B, 2, H, W) at the predicted points (B, Q, N, 2,
-        normalised) by bilinear interpolation; `seen` (B, Q, N)."""
+        """`simbench.models.mapper.sensor_inputs.sensor_features` in this mapper's BEV."""
         p = points_norm.detach()
-        b, q, n, _ = p.shape
         rng = self.to_metres(p).norm(dim=-1, keepdim=True) / float(self.cfg.bev.radius)
-        # grid_sample wants (col, row) in [-1, 1]; row 0 is x = x_max, column 0 is y = y_max.
-        grid = (1 - 2 * p).flip(-1).reshape(b, q * n, 1, 2)
-        read = F.grid_sample(evidence, grid, mode="bilinear", align_corners=False)
-        read = read.reshape(b, 2, q, n).permute(0, 2, 3, 1)  # (B, Q, N, 2)
-        probs = logits.detach().sigmoid()[:, :, None].expand(b, q, n, -1)
-        feats = [rng, read[..., :1], read[..., 1:], seen[..., None], probs]
-        return torch.cat(feats, dim=-1).detach()
+        return sensor_features(p, rng, logits, evidence, seen)
 
     def uncertainty_raw(
         self, x: torch.Tensor, points_norm: torch.Tensor, sensor: torch.Tensor | None = None
