@@ -1,23 +1,16 @@
 """SUMO plain XML, as netconvert reads it: the nodes, edges, roundabouts, lane connections,
 forbidden turns and pedestrian crossings a road is written as (frozen value types, metres,
-world frame), and `write_plain_xml`, which writes a network of them to .nod/.edg/.con.xml.
+world frame).
 
 The block grammar (`simbench.roads.blocks`) produces these pieces; `simbench.roads.procedural`
-writes them and runs netconvert.
+writes them to .nod/.edg/.con.xml (`write_plain_xml`) and runs netconvert.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-from simbench.io import atomic_write_bytes
-
-if TYPE_CHECKING:  # blocks builds on these types; the network type is only named here
-    from simbench.roads.blocks import PlainNetwork
 
 CROSSING_WIDTH = 4.0  # metres, a pedestrian crossing's default width
 
@@ -88,55 +81,6 @@ class Roundabout:
     edges: tuple[str, ...]
 
 
-def _fmt(points: np.ndarray) -> str:
-    return " ".join(f"{x:.3f},{y:.3f}" for x, y in points)
-
-
-def write_plain_xml(network: PlainNetwork, workdir: Path, stem: str) -> dict[str, Path]:
-    """Write `stem`.nod.xml, .edg.xml and (for lane connections, forbidden turns and
-    crossings) .con.xml into `workdir`.
-
-    Returns {"node-files": path, "edge-files": path[, "connection-files": path]}.
-    """
-    nodes = [
-        f'    <node id="{n.id}" x="{n.x:.3f}" y="{n.y:.3f}" type="{n.kind}"/>'
-        for n in network.nodes
-    ]
-    edges = []
-    for e in network.edges:
-        sidewalk = f' sidewalkWidth="{e.sidewalk:.2f}"' if e.sidewalk > 0 else ""
-        edges.append(
-            f'    <edge id="{e.id}" from="{e.src}" to="{e.dst}" numLanes="{e.lanes}" '
-            f'width="{e.width:.3f}" speed="{e.speed:.2f}" spreadType="{e.spread}"{sidewalk} '
-            f'shape="{_fmt(e.shape)}"/>'
-        )
-    for r in network.roundabouts:
-        edges.append(f'    <roundabout nodes="{" ".join(r.nodes)}" edges="{" ".join(r.edges)}"/>')
-    files = {
-        "node-files": (workdir / f"{stem}.nod.xml", "nodes", nodes),
-        "edge-files": (workdir / f"{stem}.edg.xml", "edges", edges),
-    }
-    connections = [
-        f'    <connection from="{c.src}" to="{c.dst}" fromLane="{c.src_lane}" '
-        f'toLane="{c.dst_lane}"/>'
-        for c in network.connections
-    ]
-    connections += [f'    <delete from="{f.src}" to="{f.dst}"/>' for f in network.forbidden]
-    connections += [
-        f'    <crossing node="{c.node}" edges="{" ".join(c.edges)}" priority="true" '
-        f'width="{c.width:.2f}"/>'
-        for c in network.crossings
-    ]
-    if connections:
-        files["connection-files"] = (workdir / f"{stem}.con.xml", "connections", connections)
-    out = {}
-    for option, (path, root, lines) in files.items():
-        text = "\n".join(['<?xml version="1.0" encoding="UTF-8"?>', f"<{root}>", *lines])
-        atomic_write_bytes(path, f"{text}\n</{root}>\n".encode())
-        out[option] = path
-    return out
-
-
 __all__ = [
     "CROSSING_WIDTH",
     "Connection",
@@ -145,5 +89,4 @@ __all__ = [
     "PlainEdge",
     "PlainNode",
     "Roundabout",
-    "write_plain_xml",
 ]

@@ -1,9 +1,9 @@
 """Road source `procedural`: seeded block-grammar maps (MetaDrive-style) with a SUMO network.
 
 The grammar in `simbench.roads.blocks` lays out straights, curves, S-curves, T- and
-X-intersections, roundabouts and on/off-ramps as SUMO plain XML (.nod.xml, .edg.xml with
-curve shapes and roundabouts, .con.xml with ramp lane connections, forbidden turns and
-pedestrian crossings; `simbench.roads.plain_xml` writes them). netconvert turns that into
+X-intersections, roundabouts and on/off-ramps as SUMO plain XML (`simbench.roads.plain_xml`),
+which `write_plain_xml` writes (.nod.xml, .edg.xml with curve shapes and roundabouts, .con.xml
+with ramp lane connections, forbidden turns and pedestrian crossings). netconvert turns that into
 a .net.xml in the same frame (no offset normalisation), and `read_net` turns the network into
 the `RoadMap`, so traffic simulated on the net runs on exactly the mapped geometry.
 
@@ -25,8 +25,7 @@ import numpy as np
 from simbench.config import check_range, to_dict
 from simbench.errors import ConfigError, MissingDependencyError, SimbenchError
 from simbench.io import atomic_write_bytes
-from simbench.roads.blocks import BLOCK_TYPES, Grammar, grow
-from simbench.roads.plain_xml import write_plain_xml
+from simbench.roads.blocks import BLOCK_TYPES, Grammar, PlainNetwork, grow
 from simbench.roads.source import ROAD_SOURCES, RoadBuild, RoadSource
 from simbench.roads.sumo_net import read_net
 
@@ -221,9 +220,59 @@ class ProceduralRoadSource(RoadSource):
         return RoadBuild(road_map, sumo_net_file=net_file)
 
 
+def _fmt(points: np.ndarray) -> str:
+    return " ".join(f"{x:.3f},{y:.3f}" for x, y in points)
+
+
+def write_plain_xml(network: PlainNetwork, workdir: Path, stem: str) -> dict[str, Path]:
+    """Write `stem`.nod.xml, .edg.xml and (for lane connections, forbidden turns and
+    crossings) .con.xml into `workdir`.
+
+    Returns {"node-files": path, "edge-files": path[, "connection-files": path]}.
+    """
+    nodes = [
+        f'    <node id="{n.id}" x="{n.x:.3f}" y="{n.y:.3f}" type="{n.kind}"/>'
+        for n in network.nodes
+    ]
+    edges = []
+    for e in network.edges:
+        sidewalk = f' sidewalkWidth="{e.sidewalk:.2f}"' if e.sidewalk > 0 else ""
+        edges.append(
+            f'    <edge id="{e.id}" from="{e.src}" to="{e.dst}" numLanes="{e.lanes}" '
+            f'width="{e.width:.3f}" speed="{e.speed:.2f}" spreadType="{e.spread}"{sidewalk} '
+            f'shape="{_fmt(e.shape)}"/>'
+        )
+    for r in network.roundabouts:
+        edges.append(f'    <roundabout nodes="{" ".join(r.nodes)}" edges="{" ".join(r.edges)}"/>')
+    files = {
+        "node-files": (workdir / f"{stem}.nod.xml", "nodes", nodes),
+        "edge-files": (workdir / f"{stem}.edg.xml", "edges", edges),
+    }
+    connections = [
+        f'    <connection from="{c.src}" to="{c.dst}" fromLane="{c.src_lane}" '
+        f'toLane="{c.dst_lane}"/>'
+        for c in network.connections
+    ]
+    connections += [f'    <delete from="{f.src}" to="{f.dst}"/>' for f in network.forbidden]
+    connections += [
+        f'    <crossing node="{c.node}" edges="{" ".join(c.edges)}" priority="true" '
+        f'width="{c.width:.2f}"/>'
+        for c in network.crossings
+    ]
+    if connections:
+        files["connection-files"] = (workdir / f"{stem}.con.xml", "connections", connections)
+    out = {}
+    for option, (path, root, lines) in files.items():
+        text = "\n".join(['<?xml version="1.0" encoding="UTF-8"?>', f"<{root}>", *lines])
+        atomic_write_bytes(path, f"{text}\n</{root}>\n".encode())
+        out[option] = path
+    return out
+
+
 __all__ = [
     "ProceduralRoadConfig",
     "ProceduralRoadSource",
     "netconvert_binary",
     "run_netconvert",
+    "write_plain_xml",
 ]
