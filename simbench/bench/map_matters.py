@@ -22,14 +22,12 @@ eval/map_matters      eval/map_matters.json         predictor/map-*, data/map-va
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from simbench.bench import stages as st
+from simbench.bench.plan import PlanBuilder, Stage
 from simbench.bench.presets import MAP_MATTERS_VARIANTS, Preset
 from simbench.config import to_dict
-
-if TYPE_CHECKING:
-    from simbench.bench.runner import BenchPlan
 
 LANE_WIDTH_M = 3.5
 # Evaluations of the GT-map predictor on perturbed maps: {row: evaluate_predictor kwargs}.
@@ -64,7 +62,7 @@ def train_scenario(preset: Preset, model_seed: int):
     )
 
 
-def add_recipes(plan: BenchPlan) -> None:
+def add_recipes(plan: PlanBuilder) -> None:
     """The reference recipes of the map-matters predictors (before references are looked up)."""
     p = plan.preset
     train_data = st.data_spec(train_scenario(p, plan.model_seed))
@@ -80,10 +78,8 @@ def add_recipes(plan: BenchPlan) -> None:
         }
 
 
-def plan_map_matters(plan: BenchPlan) -> None:
+def plan_map_matters(plan: PlanBuilder) -> None:
     """Add the block's data, model and eval stages to `plan` (after `add_recipes`)."""
-    from simbench.bench.runner import Stage
-
     p = plan.preset
     if any(name not in plan.references for name in model_names()):
         scenario = train_scenario(p, plan.model_seed)

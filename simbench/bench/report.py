@@ -1,5 +1,6 @@
 """The bench report: ``report.json`` (a fixed schema), ``report.md`` (tables, rendered by
-`simbench.bench.report_markdown`) and PNG plots.
+`simbench.bench.report_markdown`) and PNG plots (`simbench.bench.plots`), written by
+`simbench.bench.report_files.write_report`.
 
 ``report.json`` has exactly the keys::
 
@@ -48,10 +49,8 @@ from simbench.bench.presets import (
     MAP_MATTERS_VARIANTS,
     PREDICTION_VARIANTS,
     TABLE2_VARIANTS,
-    Preset,
 )
 from simbench.errors import DataError
-from simbench.io import atomic_write_bytes, atomic_write_json
 
 # 2: Table II has the no-map row; 3: proper scores and the observation rows; 4: Table II(a)
 # and Table IV; 5: Table IV pooled over its cells
@@ -281,41 +280,6 @@ def load_report(root: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
-def write_report(
-    work: Path,
-    *,
-    preset: Preset,
-    seed: int,
-    model_seed: int,
-    evals: dict[str, Path],
-    mappers: dict[str, Path],
-    val: Path,
-    references: list[str],
-) -> dict[str, Any]:
-    """Write report.json, report.md and the plots into the new directory `work`."""
-    from simbench.bench import plots
-    from simbench.bench.report_markdown import markdown
-    from simbench.data.reader import open_dataset
-
-    work.mkdir(parents=True)
-    loaded = {k: json.loads(p.read_text()) for k, p in evals.items()}
-    report = build_report(loaded, preset.name, seed)
-    validate_report(report)
-    atomic_write_json(work / "report.json", report)
-    files = plots.write_plots(work, report, loaded, mappers, open_dataset(val), seed)
-    data = {m.parent.name: n for m, n in _keyframes(val.parent).items()}
-    text = markdown(report, loaded, preset, model_seed, references, data, files)
-    atomic_write_bytes(work / "report.md", text.encode())
-    return report
-
-
-def _keyframes(data_root: Path) -> dict[Path, int]:
-    out = {}
-    for manifest in sorted(data_root.glob("*/manifest.json")):
-        out[manifest] = int(json.loads(manifest.read_text())["totals"]["keyframes"])
-    return out
-
-
 __all__ = [
     "EVALS",
     "REPORT_KEYS",
@@ -324,5 +288,4 @@ __all__ = [
     "model_metrics",
     "number",
     "validate_report",
-    "write_report",
 ]

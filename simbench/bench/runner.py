@@ -33,6 +33,7 @@ from typing import Any
 from simbench.bench import map_matters as mm
 from simbench.bench import stages as st
 from simbench.bench.journal import StageJournal, locked, spec_hash
+from simbench.bench.plan import Stage
 from simbench.bench.presets import (
     HEADS,
     NO_MAP,
@@ -54,19 +55,6 @@ from simbench.errors import ConfigError, DataError
 from simbench.executors import make_executor
 
 DEFAULT_OUT = "out/bench"
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One unit of work: `run(work)` writes `output` (a path under the out directory) and
-    returns a JSON summary. `spec` and the hashes of `deps` decide whether it is done."""
-
-    name: str
-    output: str
-    spec: dict[str, Any]
-    deps: tuple[str, ...]
-    run: Callable[[Path], dict[str, Any]]
-    resumable: bool = False
 
 
 @dataclass
@@ -435,11 +423,12 @@ class BenchPlan:
 
     def _plan_report(self) -> None:
         from simbench.bench import report as rp
+        from simbench.bench.report_files import write_report
 
         p = self.preset
 
         def run(work: Path) -> dict[str, Any]:
-            report = rp.write_report(
+            report = write_report(
                 work,
                 preset=p,
                 seed=self.seed,
