@@ -10,9 +10,10 @@ import pytest
 
 from simbench.env.sumo_backend import SumoEnvConfig
 from simbench.errors import ConfigError
-from simbench.metrics.safety import ALONE_WARN_S, LaneMatch, SafetyFrame, TrafficNearby
+from simbench.metrics.safety import LaneMatch, SafetyFrame, TrafficNearby
 from simbench.roads import RoadBuild, make_road_source
 from simbench.traffic import Tracks, make_traffic_backend
+from simbench.traffic.density import ALONE_WARN_S
 from simbench.traffic.sumo import SumoTrafficConfig, alone_s
 
 

@@ -30,8 +30,8 @@ Metrics (per episode):
   fraction of steps within all bounds.
 - ``traffic``: other vehicles whose centre is in the ego's patch (the default BEV, 60 m x 30 m
   around the ego, ego frame): ``agents_in_patch_mean`` per step and ``alone_max_s``, the
-  longest time with none. When that reaches `ALONE_WARN_S`, a `RuntimeWarning` (once per
-  process) says the traffic is too sparse for the network.
+  longest time with none. When that reaches `ALONE_WARN_S` (`simbench.traffic.density`), a
+  `RuntimeWarning` (once per process) says the traffic is too sparse for the network.
 - ``red_light``: 1 if the ego ever entered a traffic-light controlled connection (crossed its
   stop line) while its light was red (the env decides, `SafetyFrame.ran_red_light`);
   ``red_light_violations`` counts them.
@@ -71,6 +71,7 @@ from simbench.metrics.boxes import (
 from simbench.metrics.forecast import ForecastMetrics
 from simbench.metrics.road_context import LaneMatch, RoadContext
 from simbench.registry import Registry
+from simbench.traffic.density import ALONE_WARN_S, in_patch
 
 TTC_THRESHOLD_S = 1.5
 LANE_KEEPING_M = 1.0
@@ -84,10 +85,6 @@ COMFORT_BOUNDS = {
     "yaw_rate": (-0.95, 0.95),
     "yaw_accel": (-1.93, 1.93),
 }
-# The ego's patch for the traffic metric: the default BEV around the ego, ego frame.
-PATCH_HALF_LENGTH_M = 30.0
-PATCH_HALF_WIDTH_M = 15.0
-ALONE_WARN_S = 10.0
 
 
 # --- per-step input -------------------------------------------------------------------------
@@ -295,15 +292,6 @@ class Comfort(SafetyMetric):
         return {"comfort_ratio": ratio, "comfortable": float(self._ok == self._steps)}
 
 
-def in_patch(ego_box: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Whether points `xy` (A, 2) lie in the patch around `ego_box` (5,): (A,) bool."""
-    rel = np.asarray(xy, np.float64).reshape(-1, 2) - ego_box[:2]
-    c, s = np.cos(ego_box[2]), np.sin(ego_box[2])
-    x = rel[:, 0] * c + rel[:, 1] * s
-    y = -rel[:, 0] * s + rel[:, 1] * c
-    return (np.abs(x) <= PATCH_HALF_LENGTH_M) & (np.abs(y) <= PATCH_HALF_WIDTH_M)
-
-
 @SAFETY_METRICS.register("traffic")
 class TrafficNearby(SafetyMetric):
     name = "traffic"
@@ -471,10 +459,7 @@ class EpisodeScorer:
 
 
 __all__ = [
-    "ALONE_WARN_S",
     "COMFORT_BOUNDS",
-    "PATCH_HALF_LENGTH_M",
-    "PATCH_HALF_WIDTH_M",
     "SAFETY_METRICS",
     "EpisodeScorer",
     "ForecastRecord",
@@ -485,7 +470,6 @@ __all__ = [
     "box_corners",
     "boxes_overlap",
     "composite_score",
-    "in_patch",
     "overlapping",
     "time_to_collision",
 ]

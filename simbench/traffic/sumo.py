@@ -35,9 +35,9 @@ import numpy as np
 from simbench.config import check_range
 from simbench.errors import ConfigError, InputFileError, MissingDependencyError, SimbenchError
 from simbench.geometry import wrap_angle
-from simbench.metrics.safety import ALONE_WARN_S, in_patch
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
+from simbench.traffic.density import ALONE_WARN_S, in_patch
 from simbench.traffic.scene import AgentType, Scene, Tracks
 from simbench.traffic.sumo_demand import (
     LONG_TRIP_LEAD_S,
@@ -240,7 +240,7 @@ _ALONE_MESSAGE = (
 
 def alone_s(tracks: Tracks, ego: int) -> float:
     """The longest time (s) in which no other agent's centre was in the ego's patch
-    (`simbench.metrics.safety.in_patch`) while the ego was recorded."""
+    (`simbench.traffic.density.in_patch`) while the ego was recorded."""
     alone = tracks.valid[ego].copy()
     for t in np.flatnonzero(alone):
         box = np.array([*tracks.position[ego, t], tracks.heading[ego, t], 0.0, 0.0])

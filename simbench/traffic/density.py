@@ -1,0 +1,26 @@
+"""Whether the ego meets other vehicles: its patch (the default BEV, 60 m × 30 m around the
+ego, ego frame) and how long it may stay empty before the traffic counts as too sparse.
+
+Dataset generation (`simbench.traffic.sumo`) and the closed-loop traffic metric
+(`simbench.metrics.safety`) both warn by this rule, so it lives with the traffic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PATCH_HALF_LENGTH_M = 30.0
+PATCH_HALF_WIDTH_M = 15.0
+ALONE_WARN_S = 10.0  # seconds with no other vehicle in the patch: the traffic is too sparse
+
+
+def in_patch(ego_box: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Whether points `xy` (A, 2) lie in the patch around `ego_box` (5,): (A,) bool."""
+    rel = np.asarray(xy, np.float64).reshape(-1, 2) - ego_box[:2]
+    c, s = np.cos(ego_box[2]), np.sin(ego_box[2])
+    x = rel[:, 0] * c + rel[:, 1] * s
+    y = -rel[:, 0] * s + rel[:, 1] * c
+    return (np.abs(x) <= PATCH_HALF_LENGTH_M) & (np.abs(y) <= PATCH_HALF_WIDTH_M)
+
+
+__all__ = ["ALONE_WARN_S", "PATCH_HALF_LENGTH_M", "PATCH_HALF_WIDTH_M", "in_patch"]
