@@ -288,7 +288,7 @@ def highway_v0(vehicles: int, seconds: float, seed: int) -> tuple[float, float]:
 
 def untrained_predictor(root: Path) -> Path:
     """A predictor run directory with the default config and random weights."""
-    from simbench.train.predictor import PredictorRunConfig, write_untrained_run
+    from simbench.models.predictor.run import PredictorRunConfig, write_untrained_run
 
     return write_untrained_run(PredictorRunConfig(), root)
 

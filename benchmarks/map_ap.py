@@ -121,7 +121,7 @@ SUITES = {
 def mapper_predictions(dataset, run: Path) -> list[Frame]:
     """A trained mapper's top-k detections per keyframe, as `evaluate_mapper` feeds them."""
     from simbench.models.mapper.predict import detections, iterate_outputs
-    from simbench.train.mapper import load_mapper_run
+    from simbench.models.mapper.run import load_mapper_run
 
     torch.set_num_threads(1)
     model, _, _ = load_mapper_run(run)

@@ -29,7 +29,7 @@ import torch
 from simbench.models.mapper.config import load_mapper_config
 from simbench.models.mapper.losses import mapper_loss
 from simbench.models.mapper.model import count_parameters
-from simbench.train.mapper import build_mapper
+from simbench.models.mapper.run import build_mapper
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 import simbench.models.mapper.losses as losses
 from simbench.data import MapDataset, collate_keyframes
 from simbench.models.mapper.config import load_mapper_config
-from simbench.train.mapper import build_mapper
+from simbench.models.mapper.run import build_mapper
 
 
 def main() -> None:

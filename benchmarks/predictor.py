@@ -30,11 +30,8 @@ from pathlib import Path
 import torch
 
 from simbench.models.predictor import HiVTPredictor, PredictorInput, prediction_loss
-from simbench.train.predictor import (
-    iterate_batches,
-    load_predictor_config,
-    predictor_dataset,
-)
+from simbench.models.predictor.run import load_predictor_config
+from simbench.train.predictor import iterate_batches, predictor_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 

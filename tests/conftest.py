@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from simbench.models.mapper.config import mapper_config_from_dict
+from simbench.models.mapper.run import build_mapper
 from simbench.models.predictor.config import PredictorConfig
-from simbench.train.mapper import RunSpec, build_mapper, write_final
-from simbench.train.predictor import PredictorRunConfig, write_untrained_run
+from simbench.models.predictor.run import PredictorRunConfig, write_untrained_run
+from simbench.train.mapper import RunSpec, write_final
 
 
 @pytest.fixture

@@ -32,12 +32,14 @@ from simbench.cli import main
 from simbench.data import MapDataset
 from simbench.data.generate import generate_dataset
 from simbench.errors import ConfigError
+from simbench.models.checkpoint import Checkpoint, latest_checkpoint, list_checkpoints
 from simbench.models.mapper.config import load_mapper_config
 from simbench.models.mapper.losses import mapper_loss
+from simbench.models.mapper.run import build_mapper, load_mapper_run
 from simbench.models.predictor.data import collate_predictor
 from simbench.models.predictor.loss import prediction_loss
 from simbench.models.predictor.model import HiVTPredictor
-from simbench.train.checkpoint import Checkpoint, latest_checkpoint, list_checkpoints
+from simbench.models.predictor.run import load_predictor, load_predictor_config
 from simbench.train.distributed import (
     DistContext,
     Launch,
@@ -45,20 +47,8 @@ from simbench.train.distributed import (
     distributed,
     rank_slice,
 )
-from simbench.train.mapper import (
-    build_mapper,
-    collate,
-    load_mapper_run,
-    mapper_proposals,
-    parameter_groups,
-    train_mapper,
-)
-from simbench.train.predictor import (
-    load_predictor,
-    load_predictor_config,
-    predictor_dataset,
-    train_predictor,
-)
+from simbench.train.mapper import collate, mapper_proposals, parameter_groups, train_mapper
+from simbench.train.predictor import predictor_dataset, train_predictor
 from tests.test_data_sources import tiny_scenario
 from tests.test_mapper_synth import write_synthetic_dataset
 

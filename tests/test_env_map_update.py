@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import simbench.env  # noqa: F401  (registers the ids)
+from simbench.data.map_estimate import MapEstimate
 from simbench.env.map_estimators import carry_map
 from simbench.errors import ConfigError
 from simbench.geometry import ego_to_world
-from simbench.models.predictor.data import MapEstimate
 from tests.test_env import SMALL
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from simbench.data.map_estimate import MapEstimate
 from simbench.env.forecasters import AgentHistory, ConstantVelocity, OracleVelocity
 from simbench.env.kinematics import BicycleModel
 from simbench.env.map_estimators import (
@@ -15,7 +16,6 @@ from simbench.env.map_estimators import (
 )
 from simbench.env.planner import LanePlanner, PlannerConfig, departure_risk, reference_path
 from simbench.errors import ConfigError
-from simbench.models.predictor.data import MapEstimate
 from simbench.perception.observation import Observation
 from simbench.roads.types import MapClass
 

@@ -17,8 +17,8 @@ from simbench.models.mapper.config import (
 )
 from simbench.models.mapper.losses import mapper_loss, match_batch
 from simbench.models.mapper.matching import gt_orderings, hungarian_match
+from simbench.models.mapper.run import build_mapper
 from simbench.roads.patch import equivalent_orderings
-from simbench.train.mapper import build_mapper
 from tests.test_mapper_synth import synthetic_batch
 
 HEADS = ("det", "iid-laplace", "iid-gauss", "blockdiag", "lrpd", "full")

@@ -12,7 +12,8 @@ from simbench.metrics.family_floors import diagonal_floor, factor_analysis
 from simbench.models.mapper.config import LossConfig, ModelConfig
 from simbench.models.mapper.losses import match_batch, matched_nll
 from simbench.models.mapper.observation_reference import evaluate_observation
-from simbench.train.mapper import build_mapper, clip_gradients
+from simbench.models.mapper.run import build_mapper
+from simbench.train.mapper import clip_gradients
 from simbench.uncertainty import FullGauss, IIDGauss
 from tests.test_mapper_synth import synthetic_batch, synthetic_keyframe
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from simbench.cli import main
-from simbench.train.checkpoint import list_checkpoints, load_checkpoint
+from simbench.models.checkpoint import list_checkpoints, load_checkpoint
 from tests.test_mapper_synth import write_synthetic_dataset
 
 CONFIG = """

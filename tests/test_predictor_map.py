@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from simbench.data.map_estimate import MapEstimate
 from simbench.errors import ConfigError
 from simbench.models.predictor import HiVTPredictor, PredictorConfig, PredictorInput
-from simbench.models.predictor.data import AgentSample, MapEstimate, PredictorDataset
+from simbench.models.predictor.data import AgentSample, PredictorDataset
 from simbench.models.predictor.map_features import (
     INVARIANT_DIM,
     diagonal_only,
@@ -274,7 +275,7 @@ def test_env_forecaster_feeds_anchors_and_invariant_features(tmp_path, monkeypat
 
     import simbench.env  # noqa: F401
     from simbench.env.forecasters import PredictorForecaster
-    from simbench.train.predictor import PredictorRunConfig, write_untrained_run
+    from simbench.models.predictor.run import PredictorRunConfig, write_untrained_run
     from tests.test_env_models import SMALL
 
     model_cfg = _segments(map_uncertainty="invariant", lane_anchor=True, num_modes=2)

@@ -18,7 +18,8 @@ from simbench.data.manifest import ShardRecord, build_manifest, keyframe_counts,
 from simbench.data.shard import write_shard
 from simbench.errors import DataError
 from simbench.models.predictor.data import PredictorDataset, collate_predictor
-from simbench.train.predictor import load_predictor_config, train_predictor
+from simbench.models.predictor.run import load_predictor_config
+from simbench.train.predictor import train_predictor
 from tests.test_data_sources import tiny_scenario
 
 PREDICTOR = """
@@ -304,7 +305,7 @@ def test_damaged_weights_are_refused_by_their_checksum(run_gt: Path, tmp_path: P
     import shutil
 
     from simbench.errors import DataError
-    from simbench.train.predictor import load_predictor
+    from simbench.models.predictor.run import load_predictor
 
     copy = tmp_path / "run"
     shutil.copytree(run_gt, copy)

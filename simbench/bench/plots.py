@@ -146,7 +146,7 @@ def write_plots(
     """Write every figure into `work`; returns {title: file name} in report order."""
     from simbench.bench.structure import heatmap
     from simbench.models.mapper.plot import plot_predictions
-    from simbench.train.mapper import load_mapper_run
+    from simbench.models.mapper.run import load_mapper_run
 
     frame = busiest_frame(val)
     runs = [(h, load_mapper_run(mappers[h])[0]) for h in ("iid-laplace", "lrpd")]

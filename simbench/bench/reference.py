@@ -105,11 +105,11 @@ def find_reference(root: Path, preset: str, name: str, recipe: dict[str, Any]) -
 def load_run(name: str, run: Path) -> None:
     """Load the model of run directory `run` (a `SimbenchError` if it does not load)."""
     if model_kind(name) == "mapper":
-        from simbench.train.mapper import load_mapper_run
+        from simbench.models.mapper.run import load_mapper_run
 
         load_mapper_run(run)
     else:
-        from simbench.train.predictor import load_predictor
+        from simbench.models.predictor.run import load_predictor
 
         load_predictor(run)
 

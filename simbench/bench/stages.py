@@ -18,8 +18,8 @@ from simbench.bench.presets import MAP_MATTERS_VARIANTS, PREDICTOR_CONFIGS, Pres
 from simbench.config import from_dict, replace, to_dict
 from simbench.io import atomic_write_json
 from simbench.models.mapper.config import MapperConfig, load_mapper_config, mapper_config_from_dict
+from simbench.models.predictor.run import PredictorRunConfig, load_predictor_config
 from simbench.scenario import Scenario, load_scenario
-from simbench.train.predictor import PredictorRunConfig, load_predictor_config
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 
@@ -143,7 +143,7 @@ def export_maps(mapper_run: Path, data: Path, work: Path, device: str) -> dict[s
     """Frozen predictions of the mapper in `mapper_run` on dataset `data`."""
     from simbench.data.reader import open_dataset
     from simbench.models.mapper.export import export_predictions
-    from simbench.train.mapper import load_mapper_run
+    from simbench.models.mapper.run import load_mapper_run
 
     model, _, meta = load_mapper_run(mapper_run, device)
     info = {"run": mapper_run.name, "step": meta.get("step"), "sha256": meta.get("sha256")}
@@ -169,7 +169,7 @@ def evaluate_mappers(
     from simbench.data.reader import open_dataset
     from simbench.models.mapper.evaluate import evaluate_mapper
     from simbench.models.mapper.observation_reference import evaluate_observation
-    from simbench.train.mapper import load_mapper_run
+    from simbench.models.mapper.run import load_mapper_run
 
     dataset = open_dataset(data)
     out: dict[str, Any] = {}
@@ -194,7 +194,8 @@ def evaluate_predictors(
     """`evaluate_predictor` of every run on `data` with its maps: {variant: result}; plus,
     for each `perturbations` entry {name: {"run": variant, **evaluate_predictor kwargs}},
     that variant's run on perturbed maps under `name` (e.g. a map shifted by a lane width)."""
-    from simbench.train.predictor import evaluate_predictor, load_predictor
+    from simbench.models.predictor.run import load_predictor
+    from simbench.train.predictor import evaluate_predictor
 
     out = {}
     for variant, run in runs.items():
@@ -215,7 +216,7 @@ def write_json(work: Path, obj: Any) -> None:
 
 def check_device(device: str) -> str:
     """The canonical name of torch device `device`; `ConfigError` if unknown or unavailable."""
-    from simbench.train.mapper import parse_device
+    from simbench.models.device import parse_device
 
     return str(parse_device(device))
 

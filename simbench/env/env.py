@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from simbench.config import from_dict, to_dict
+from simbench.data.map_estimate import MapEstimate
 from simbench.env.backend import DT, Frame, SimulatorError, make_backend
 from simbench.env.config import ClosedLoopConfig
 from simbench.env.errors import EpisodeStateError, InvalidActionError
@@ -73,7 +74,6 @@ from simbench.metrics.safety import (
     RoadContext,
     SafetyFrame,
 )
-from simbench.models.predictor.data import MapEstimate
 from simbench.perception.config import NoiseConfig
 from simbench.perception.corruptor import Corruptor
 from simbench.roads.patch import PatchExtractor

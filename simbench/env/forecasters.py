@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from simbench.data.map_estimate import MapEstimate
 from simbench.errors import ConfigError
-from simbench.models.predictor.data import MapEstimate
 from simbench.registry import Registry
 
 if TYPE_CHECKING:  # torch is imported only by the predictor forecaster, when it is built
@@ -142,7 +142,7 @@ class OracleVelocity(Forecaster):
 
 @FORECASTERS.register("predictor")
 class PredictorForecaster(Forecaster):
-    """A trained predictor run (`simbench.train.predictor.load_predictor`)."""
+    """A trained predictor run (`simbench.models.predictor.run.load_predictor`)."""
 
     name = "predictor"
     batched = True
@@ -158,7 +158,7 @@ class PredictorForecaster(Forecaster):
         super().__init__(num_modes, future_steps, dt)
         import torch
 
-        from simbench.train.predictor import load_predictor
+        from simbench.models.predictor.run import load_predictor
 
         self._torch = torch
         self.model, cfg, _ = load_predictor(run)

@@ -1,7 +1,7 @@
 """Map estimators of the closed-loop env: what the ego believes the map is, with uncertainty.
 
 Each turns one frame's ground-truth patch and corrupted observation into a `MapEstimate`
-(`simbench.models.predictor.data`): per element a class, a confidence score, the N point means
+(`simbench.data.map_estimate`): per element a class, a confidence score, the N point means
 (ego frame, metres), the per-point 2 × 2 marginal covariances and the rows of a low-rank
 factor (the covariance is D + L·Lᵀ with D diagonal, so D = diag(marginal) − rowsum(L²)).
 
@@ -35,10 +35,10 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
+from simbench.data.map_estimate import MapEstimate
 from simbench.env.config import DEFAULT_MIN_SCORE, ClosedLoopConfig
 from simbench.errors import ConfigError
 from simbench.geometry import rotation
-from simbench.models.predictor.data import MapEstimate
 from simbench.perception.config import NoiseConfig
 from simbench.perception.observation import Observation
 from simbench.registry import Registry
@@ -222,7 +222,7 @@ class MapperMap(MapEstimator):
     def __init__(self, run: str | Path, bev: BevRange, num_points: int, min_score: float) -> None:
         import torch
 
-        from simbench.train.mapper import load_mapper_run
+        from simbench.models.mapper.run import load_mapper_run
 
         self._torch = torch
         self.model, config, meta = load_mapper_run(run)

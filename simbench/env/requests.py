@@ -14,9 +14,9 @@ from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from simbench.data.map_estimate import MapEstimate
 from simbench.env.forecasters import AgentHistory, ForecastArrays, Forecaster
 from simbench.env.map_estimators import MapEstimator
-from simbench.models.predictor.data import MapEstimate
 from simbench.perception.observation import Observation
 from simbench.roads.patch import MapPatch
 

@@ -170,7 +170,7 @@ def _plot(args: argparse.Namespace) -> int:
 def _load_run(run: str, device: str = "cpu") -> tuple[Any, Any, dict]:
     """`load_mapper_run`, with a run whose model.json is valid JSON of the wrong shape (a list,
     keys missing) reported as damaged instead of failing inside the loader."""
-    from simbench.train.mapper import load_mapper_run
+    from simbench.models.mapper.run import load_mapper_run
 
     try:
         return load_mapper_run(run, device)

@@ -3,7 +3,7 @@
 A run directory holds
 
 - ``run.json``: the resolved config, data directories, mix weights, seed and epochs;
-- ``checkpoints/step-<n>/``: resumable checkpoints (`simbench.train.checkpoint`);
+- ``checkpoints/step-<n>/``: resumable checkpoints (`simbench.models.checkpoint`);
 - ``log.csv`` (+ ``tensorboard/`` when installed): one row per step;
 - ``model.safetensors`` + ``model.json``: the final weights and the model config, written
   when training finishes (what `simbench eval|plot|export mapper` read).
@@ -36,25 +36,23 @@ from torch.utils.data import ConcatDataset, DataLoader
 from simbench.config import to_dict
 from simbench.errors import ConfigError, DataError, InputFileError
 from simbench.io import atomic_write_bytes, atomic_write_json
-from simbench.models.mapper.config import MapperConfig, ModelConfig, mapper_config_from_dict
-from simbench.models.mapper.losses import mapper_loss
-from simbench.models.mapper.model import Mapper, Proposals, count_parameters
-from simbench.train.checkpoint import (
+from simbench.models.checkpoint import (
     latest_checkpoint,
-    list_checkpoints,
     save_checkpoint,
     sha256_bytes,
-    tensors_from_bytes,
     tensors_to_bytes,
 )
+from simbench.models.device import parse_device
+from simbench.models.mapper.config import MapperConfig
+from simbench.models.mapper.losses import mapper_loss
+from simbench.models.mapper.model import Mapper, Proposals, count_parameters
+from simbench.models.mapper.run import FINAL_META, FINAL_WEIGHTS, build_mapper
 from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
 
 RUN_FILE = "run.json"
 # Query embeddings and reference points are not weight-decayed (as DETR's query embeddings).
 _NO_DECAY = frozenset({"inst_content", "pt_content", "inst_ref", "pt_ref"})
-FINAL_WEIGHTS = "model.safetensors"
-FINAL_META = "model.json"
 LOG_COLUMNS = (
     "epoch",
     "lr",
@@ -67,13 +65,6 @@ LOG_COLUMNS = (
     "grad_norm",
     "frames_per_s",
 )
-
-
-def build_mapper(cfg: ModelConfig, seed: int) -> Mapper:
-    """A freshly initialised mapper whose weights depend on `seed` only."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return Mapper(cfg)
 
 
 def mapper_proposals(model: Mapper, batch: dict) -> Proposals | None:
@@ -183,17 +174,6 @@ class RunSpec:
             "seed": self.seed,
             "epochs": self.epochs,
         }
-
-
-def parse_device(device: str) -> torch.device:
-    """A torch device from a user string; unknown or unavailable devices are `ConfigError`s."""
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device!r}: CUDA is not available on this machine")
-    return dev
 
 
 def _move(batch: dict, device: torch.device) -> dict:
@@ -473,54 +453,11 @@ def write_final(model: Mapper, spec: RunSpec, out: Path, step: int) -> None:
     atomic_write_json(out / FINAL_META, meta)
 
 
-def load_mapper_run(run: str | Path, device: str = "cpu") -> tuple[Mapper, MapperConfig, dict]:
-    """Load a trained mapper from a run directory (final weights, else the newest checkpoint).
-
-    Returns (model in eval mode, its config, metadata). A missing or corrupted run raises a
-    `SimbenchError` naming the file.
-    """
-    run = Path(run)
-    if not run.is_dir():
-        raise InputFileError(f"run directory not found: {run}")
-    meta_path = run / FINAL_META
-    if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"{meta_path} is corrupted: {exc}") from None
-        weights_path = run / FINAL_WEIGHTS
-        if not weights_path.is_file():
-            raise DataError(f"{weights_path} is missing")
-        raw = weights_path.read_bytes()
-        if sha256_bytes(raw) != meta.get("sha256"):
-            raise DataError(f"{weights_path} is corrupted or truncated (sha256 mismatch)")
-        state = tensors_from_bytes(raw, str(weights_path))
-        config = mapper_config_from_dict(meta["config"])
-    elif list_checkpoints(run / "checkpoints"):
-        ckpt = latest_checkpoint(run / "checkpoints")
-        assert ckpt is not None
-        state = ckpt.model
-        config = mapper_config_from_dict(ckpt.state["run"]["config"])
-        meta = {"step": ckpt.step, "seed": ckpt.state["run"]["seed"], "kappa": 1.0}
-    else:
-        raise InputFileError(f"{run} holds no trained mapper ({FINAL_META} or checkpoints)")
-    model = build_mapper(config.model, 0)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise DataError(
-            f"weights in {run} do not fit its config: {str(exc).splitlines()[0]}"
-        ) from None
-    return model.to(parse_device(device)).eval(), config, meta
-
-
 __all__ = [
     "RunSpec",
-    "build_mapper",
     "clip_gradients",
     "epoch_order",
     "kappa_at",
-    "load_mapper_run",
     "lr_at",
     "mapper_proposals",
     "open_datasets",

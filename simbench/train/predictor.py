@@ -2,7 +2,7 @@
 
 A run directory holds ``config.json`` (the resolved config, the data and maps it was trained
 on, their N, head and rank), checkpoints ``ckpt/step-*/`` (safetensors + JSON, see
-`simbench.train.checkpoint`), ``log.csv`` and, when training finishes, ``model.safetensors``
+`simbench.models.checkpoint`), ``log.csv`` and, when training finishes, ``model.safetensors``
 and ``train_summary.json``. Training resumes from the newest checkpoint; a resumed run ends
 with the same weights, byte for byte, as an uninterrupted one (the shuffling of epoch e is
 drawn from a generator seeded by (seed, e), and torch's RNG state is checkpointed).
@@ -18,18 +18,22 @@ import json
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from simbench.config import check_range, from_dict, load_toml, to_dict
-from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.config import to_dict
+from simbench.errors import ConfigError, DataError
 from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.metrics.forecast import ForecastMetrics, constant_velocity_forecast
-from simbench.models.predictor.config import PredictorConfig
+from simbench.models.checkpoint import (
+    latest_checkpoint,
+    save_checkpoint,
+    sha256_bytes,
+    tensors_to_bytes,
+)
 from simbench.models.predictor.data import (
     BUILTIN_MAPS,
     PredictorBatch,
@@ -38,63 +42,12 @@ from simbench.models.predictor.data import (
 )
 from simbench.models.predictor.loss import prediction_loss, to_local
 from simbench.models.predictor.model import HiVTPredictor
-from simbench.train.checkpoint import (
-    latest_checkpoint,
-    save_checkpoint,
-    sha256_bytes,
-    tensors_from_bytes,
-    tensors_to_bytes,
-)
+from simbench.models.predictor.run import PredictorRunConfig
 from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
 
 WHO = ("ego", "all")
 SETS = (*WHO, "turning")
-
-
-@dataclass(frozen=True)
-class PredictorTrainConfig:
-    """Optimisation settings (AdamW + cosine schedule with linear warm-up, as the paper).
-
-    min_score: mapper queries below this best-class score are dropped from the map.
-    num_threads: torch CPU threads while training (0: torch's default).
-    """
-
-    epochs: int = 20
-    batch_size: int = 16
-    lr: float = 6e-4
-    weight_decay: float = 1e-2
-    warmup_steps: int = 50
-    grad_clip: float = 5.0
-    min_score: float = 0.3
-    seed: int = 0
-    num_threads: int = 0
-
-    def __post_init__(self) -> None:
-        check_range("train.epochs", self.epochs, 1, 100_000)
-        check_range("train.batch_size", self.batch_size, 1, 4096)
-        check_range("train.lr", self.lr, 0.0, 1.0, lo_open=True)
-        check_range("train.weight_decay", self.weight_decay, 0.0, 10.0)
-        check_range("train.warmup_steps", self.warmup_steps, 0, 10**7)
-        check_range("train.grad_clip", self.grad_clip, 0.0, 1e6, lo_open=True)
-        check_range("train.min_score", self.min_score, 0.0, 1.0)
-        check_range("train.seed", self.seed, 0, 2**63 - 1)
-        check_range("train.num_threads", self.num_threads, 0, 1024)
-
-
-@dataclass(frozen=True)
-class PredictorRunConfig:
-    """A predictor config file: [model] and [train] tables."""
-
-    name: str = "predictor"
-    model: PredictorConfig = field(default_factory=PredictorConfig)
-    train: PredictorTrainConfig = field(default_factory=PredictorTrainConfig)
-
-
-def load_predictor_config(path: str | Path) -> PredictorRunConfig:
-    data = load_toml(path)
-    data.setdefault("name", Path(path).stem)
-    return from_dict(PredictorRunConfig, data)
 
 
 def predictor_dataset(
@@ -295,57 +248,6 @@ def _train(
         atomic_write_json(out / "train_summary.json", {**summary, "sha256": sha256_bytes(data)})
     ctx.barrier()  # the final model exists when any rank returns
     return summary
-
-
-def _recorded_sha256(run: Path) -> str | None:
-    """The weights' sha256 recorded by training (None for runs made before it was)."""
-    path = run / "train_summary.json"
-    if not path.is_file():
-        return None
-    try:
-        value = json.loads(path.read_text()).get("sha256")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
-        raise DataError(f"{path} is corrupted: {exc}") from None
-    return value if isinstance(value, str) else None
-
-
-def write_untrained_run(cfg: PredictorRunConfig, out: str | Path, seed: int = 0) -> Path:
-    """A predictor run directory `out` with `cfg` and randomly initialised weights (torch seed
-    `seed`, the global generator left as it was): for throughput benchmarks and tests, which
-    need a loadable run but not a trained one."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = HiVTPredictor(cfg.model)
-    atomic_write_bytes(out / "model.safetensors", tensors_to_bytes(model.state_dict()))
-    atomic_write_json(out / "config.json", {"config": to_dict(cfg), "data": "", "maps": "gt"})
-    return out
-
-
-def load_predictor(run: str | Path) -> tuple[HiVTPredictor, PredictorRunConfig, dict[str, Any]]:
-    """The trained model of run directory `run` (in eval mode), its config and run record."""
-    run = Path(run)
-    cfg_path, weights = run / "config.json", run / "model.safetensors"
-    if not cfg_path.is_file() or not weights.is_file():
-        raise InputFileError(f"{run} is not a finished predictor run (config/model missing)")
-    try:
-        record = json.loads(cfg_path.read_text())
-        cfg = from_dict(PredictorRunConfig, record["config"])
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
-        raise DataError(f"run config {cfg_path} is corrupted: {exc}") from None
-    model = HiVTPredictor(cfg.model)
-    raw = weights.read_bytes()
-    expected = _recorded_sha256(run)
-    if expected is not None and sha256_bytes(raw) != expected:
-        raise DataError(f"{weights} is corrupted or truncated (sha256 mismatch)")
-    state = tensors_from_bytes(raw, str(weights))
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
-        raise DataError(f"predictor weights {weights} do not match its config: {first}") from None
-    return model.eval(), cfg, record
 
 
 TURN_THRESHOLD = np.deg2rad(20.0)  # a "map-dependent" agent turns by more than this in 3 s

@@ -28,8 +28,9 @@ def _check_data(data: str) -> str:
 
 def _train(args: argparse.Namespace) -> int:
     from simbench.config import replace
+    from simbench.models.predictor.run import load_predictor_config
     from simbench.train.distributed import current_launch
-    from simbench.train.predictor import load_predictor_config, train_predictor
+    from simbench.train.predictor import train_predictor
 
     cfg = load_predictor_config(args.config)
     if args.epochs is not None or args.seed is not None:
@@ -48,7 +49,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from simbench.train.predictor import evaluate_predictor, load_predictor
+    from simbench.models.predictor.run import load_predictor
+    from simbench.train.predictor import evaluate_predictor
 
     model, cfg, record = load_predictor(args.run)
     data = _check_data(args.data or record["data"])

@@ -28,6 +28,7 @@ import torch
 
 from simbench.data.keyframe import Keyframe
 from simbench.data.manifest import MANIFEST_NAME
+from simbench.data.map_estimate import MapEstimate
 from simbench.data.reader import Dataset, open_dataset
 from simbench.errors import DataError, InputFileError, SimbenchError
 from simbench.geometry import wrap_angle
@@ -50,70 +51,28 @@ BUILTIN_MAPS = (GROUND_TRUTH, NO_MAP, OBSERVATION, OBSERVATION_DIAG)
 SKIP_REASONS = ("no_agents", "no_current_state")
 
 
-@dataclass(frozen=True, eq=False)
-class MapEstimate:
-    """A map given to the predictor, in one keyframe's ego frame.
+def gaussian_estimate(
+    classes: np.ndarray, mean: np.ndarray, cov: np.ndarray, scores: np.ndarray
+) -> MapEstimate:
+    """A Gaussian map: means (E, N, 2) m and dense covariances (E, 2N, 2N) m², with the
+    predictor's invariant covariance features (`map_features`)."""
+    e, n = mean.shape[:2]
+    blocks = np.asarray(cov).reshape(e, n, 2, n, 2)[:, np.arange(n), :, np.arange(n)]
+    return MapEstimate(
+        classes=np.asarray(classes, np.int64),
+        scores=np.asarray(scores, np.float32),
+        mean=np.asarray(mean, np.float32),
+        point_cov=np.ascontiguousarray(blocks.transpose(1, 0, 2, 3), np.float32),
+        lowrank=np.zeros((e, n, 2, 0), np.float32),
+        invariant=invariant_features(mean, cov),
+    )
 
-    classes: (E,) int64; scores: (E,) float32, confidence in [0, 1];
-    mean: (E, N, 2) float32, metres; point_cov: (E, N, 2, 2) float32, m², per-point marginals;
-    lowrank: (E, N, 2, R') float32, metres, rows of √κ·L (R' = 0 for heads without a factor).
-    invariant: (E, N, 6) float32 or None (zero) — the gauge- and rotation-invariant covariance
-        features of `map_features`.
-    """
 
-    classes: np.ndarray
-    scores: np.ndarray
-    mean: np.ndarray
-    point_cov: np.ndarray
-    lowrank: np.ndarray
-    invariant: np.ndarray | None = None
-
-    @classmethod
-    def empty(cls, num_points: int) -> MapEstimate:
-        """No map at all: what history alone predicts."""
-        n = num_points
-        return cls(
-            classes=np.zeros(0, np.int64),
-            scores=np.zeros(0, np.float32),
-            mean=np.zeros((0, n, 2), np.float32),
-            point_cov=np.zeros((0, n, 2, 2), np.float32),
-            lowrank=np.zeros((0, n, 2, 0), np.float32),
-        )
-
-    @classmethod
-    def from_covariance(
-        cls, classes: np.ndarray, mean: np.ndarray, cov: np.ndarray, scores: np.ndarray
-    ) -> MapEstimate:
-        """A Gaussian map: means (E, N, 2) m and dense covariances (E, 2N, 2N) m²."""
-        e, n = mean.shape[:2]
-        blocks = np.asarray(cov).reshape(e, n, 2, n, 2)[:, np.arange(n), :, np.arange(n)]
-        return cls(
-            classes=np.asarray(classes, np.int64),
-            scores=np.asarray(scores, np.float32),
-            mean=np.asarray(mean, np.float32),
-            point_cov=np.ascontiguousarray(blocks.transpose(1, 0, 2, 3), np.float32),
-            lowrank=np.zeros((e, n, 2, 0), np.float32),
-            invariant=invariant_features(mean, cov),
-        )
-
-    @classmethod
-    def observation(cls, kf: Keyframe, diagonal: bool = False) -> MapEstimate:
-        """The corruptor's observation of `kf` with its exact Σ_true (or only its diagonal)."""
-        cov = diagonal_only(kf.obs_cov) if diagonal else kf.obs_cov
-        scores = np.ones(len(kf.obs_classes), np.float32)
-        return cls.from_covariance(kf.obs_classes, kf.obs_points, cov, scores)
-
-    @classmethod
-    def ground_truth(cls, classes: np.ndarray, points: np.ndarray) -> MapEstimate:
-        """The GT map: certain (zero covariance), confidence 1. points: (E, N, 2) metres."""
-        e, n = points.shape[:2]
-        return cls(
-            classes=np.asarray(classes, np.int64),
-            scores=np.ones(e, np.float32),
-            mean=np.asarray(points, np.float32),
-            point_cov=np.zeros((e, n, 2, 2), np.float32),
-            lowrank=np.zeros((e, n, 2, 0), np.float32),
-        )
+def observation_estimate(kf: Keyframe, diagonal: bool = False) -> MapEstimate:
+    """The corruptor's observation of `kf` with its exact Σ_true (or only its diagonal)."""
+    cov = diagonal_only(kf.obs_cov) if diagonal else kf.obs_cov
+    scores = np.ones(len(kf.obs_classes), np.float32)
+    return gaussian_estimate(kf.obs_classes, kf.obs_points, cov, scores)
 
 
 @dataclass(frozen=True, eq=False)
@@ -349,7 +308,7 @@ class PredictorDataset(torch.utils.data.Dataset):
             elif str(maps) == NO_MAP:
                 est = MapEstimate.empty(ds.num_points)
             elif str(maps) in (OBSERVATION, OBSERVATION_DIAG):
-                est = MapEstimate.observation(kf, diagonal=str(maps) == OBSERVATION_DIAG)
+                est = observation_estimate(kf, diagonal=str(maps) == OBSERVATION_DIAG)
             else:
                 est = store.get(kf.frame_id)
             self.items.append((sample, est))

@@ -7,7 +7,8 @@ import dataclasses
 
 import numpy as np
 
-from simbench.models.predictor.data import MapEstimate, PredictorDataset
+from simbench.data.map_estimate import MapEstimate
+from simbench.models.predictor.data import PredictorDataset
 
 
 def shifted(est: MapEstimate, dy: float) -> MapEstimate:
