@@ -29,7 +29,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import simbench.env  # noqa: E402, F401
-from simbench.env.planner import LanePlanner  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))

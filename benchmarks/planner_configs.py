@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from env import CONFIG  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
-from simbench.env.planner import LanePlanner  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
 
 VARIANTS = {
     "default": {},

@@ -2,7 +2,7 @@
 
 Drives episodes on the corruptor's observation with its exact Σ_true (``observation-lrpd``);
 at every step, for the planner's own candidate set, the lane-departure risk
-(`simbench.env.planner_risk.departure_risk`) is evaluated three times on the *same* means and
+(`simbench.planning.risk.departure_risk`) is evaluated three times on the *same* means and
 the same random draws (one seed per step): with Σ_true (low rank + diagonal), with diag Σ_true
 (the per-coordinate variances kept, the correlation dropped: what the iid variant sees) and
 with no uncertainty. Reported per cell (ℓ, amplitude):
@@ -35,8 +35,8 @@ import numpy as np  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
 from simbench.bench.structure import cell_noise  # noqa: E402
-from simbench.env.planner import LanePlanner  # noqa: E402
-from simbench.env.planner_risk import departure_risk  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
+from simbench.planning.risk import departure_risk  # noqa: E402
 
 
 def variants(obs: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:

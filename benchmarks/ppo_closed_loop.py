@@ -80,7 +80,7 @@ def main() -> None:
     parser.add_argument("--old-takeover", action="store_true", help="the baseline (pre-fix)")
     args = parser.parse_args()
     if args.old_takeover:
-        import simbench.env.sumo_backend as sumo_backend
+        import simbench.env.backends.sumo as sumo_backend
 
         sumo_backend._settled = lambda ls: True  # take over whatever SUMO is doing
     import torch

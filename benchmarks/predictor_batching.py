@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from env import CONFIG, models_in_loop  # noqa: E402
 
-from simbench.env.planner import LanePlanner  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """How often the env takes the ego over from SUMO in the middle of a lane change (issue 16).
 
 Taking the ego over with moveToXY while SUMO's continuous lane change of it runs is the
-precondition of the libsumo segfault of issue 16 (`simbench.env.sumo_backend._settled`). This
+precondition of the libsumo segfault of issue 16 (`simbench.env.backends.sumo._settled`). This
 resets the default env (``episode_s`` = 1) on seeds 0..N-1 and counts the episodes whose ego
 has a non-zero lateral lane offset at the takeover, i.e. is mid-lane-change. ``--old``
 replays the takeover of before the fix (at the end of the warm-up whatever SUMO is doing), as
@@ -24,7 +24,7 @@ import json  # noqa: E402
 import gymnasium as gym  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
-import simbench.env.sumo_backend as sumo_backend  # noqa: E402
+import simbench.env.backends.sumo as sumo_backend  # noqa: E402
 from simbench.errors import SimbenchError  # noqa: E402
 
 

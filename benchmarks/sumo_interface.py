@@ -33,7 +33,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
-from simbench.env.planner import LanePlanner  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
 
 CONFIG = {
     "scenario": "correlated",

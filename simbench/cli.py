@@ -24,7 +24,7 @@ COMMAND_MODULES = (
     "simbench.data.commands",
     "simbench.models.commands",
     "simbench.models.predictor.commands",
-    "simbench.env.commands",
+    "simbench.env.rollouts.commands",
     "simbench.bench",
 )
 

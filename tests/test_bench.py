@@ -20,7 +20,7 @@ from simbench.bench.stages import (
     predictor_config,
 )
 from simbench.cli import main
-from simbench.env.rollout import REPORTED
+from simbench.env.rollouts.rollout import REPORTED
 from simbench.errors import ConfigError, DataError, InputFileError
 
 
@@ -256,7 +256,7 @@ def test_number_rounds_and_drops_non_finite() -> None:
 
 # --- closed loop ----------------------------------------------------------------------------
 def test_closed_loop_variants_and_compact_summary() -> None:
-    from simbench.env.rollout import RolloutSpec, summarize
+    from simbench.env.rollouts.rollout import RolloutSpec, summarize
 
     p = get_preset("test")
     assert map_source(p, "gt") == "oracle" and map_source(p, "lrpd") == "observation-lrpd"

@@ -8,7 +8,7 @@ import pytest
 
 import simbench.env  # noqa: F401  (registers the ids)
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.map_estimators import carry_map
+from simbench.env.perception.map_estimators import carry_map
 from simbench.errors import ConfigError
 from simbench.geometry import ego_to_world
 from tests.test_env import SMALL

@@ -6,17 +6,20 @@ import numpy as np
 import pytest
 
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.forecasters import AgentHistory, ConstantVelocity, OracleVelocity
 from simbench.env.kinematics import BicycleModel
-from simbench.env.map_estimators import (
+from simbench.env.perception.forecasters import AgentHistory, ConstantVelocity, OracleVelocity
+from simbench.env.perception.map_estimators import (
     ObservationMap,
     _visible_parts,
     lowrank_plus_diagonal,
     point_marginals,
 )
-from simbench.env.planner import LanePlanner, PlannerConfig, departure_risk, reference_path
 from simbench.errors import ConfigError
 from simbench.perception.observation import Observation
+from simbench.planning.config import PlannerConfig
+from simbench.planning.lane import LanePlanner
+from simbench.planning.path import reference_path
+from simbench.planning.risk import departure_risk
 from simbench.roads.types import MapClass
 
 N = 20
@@ -162,7 +165,7 @@ def _road_obs(boundary_sigma: float = 0.0, lowrank: bool = False, agents=()) -> 
         obs["forecast_loc"][j, :, :, 0] = ax + speed * t
         obs["forecast_loc"][j, :, :, 1] = ay
         obs["forecast_prob"][j] = [1.0, 0.0]
-        # The constant-velocity forecaster's scales (simbench.env.forecasters).
+        # The constant-velocity forecaster's scales (simbench.env.perception.forecasters).
         lon, lat = 0.2 + 0.1 * speed * t, 0.1 + (0.05 + 0.02 * speed) * t
         obs["forecast_scale"][j] = np.stack([lon, lat], -1)[None]
     return obs

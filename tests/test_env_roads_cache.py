@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from simbench.env.roads import cached_build
+from simbench.env.backends.roads import cached_build
 from simbench.roads.source import make_road_source
 from tests.sumo_nets import build_lefthand, build_plain
 
@@ -26,8 +26,8 @@ def test_a_file_network_is_built_once_and_again_after_it_changes(tmp_path: Path)
 
 
 def test_a_rollout_journal_refuses_a_changed_network(tmp_path: Path) -> None:
-    from simbench.env.rollout import RolloutSpec
-    from simbench.env.rollout_journal import RolloutJournal, rollout_fingerprint
+    from simbench.env.rollouts.journal import RolloutJournal, rollout_fingerprint
+    from simbench.env.rollouts.rollout import RolloutSpec
     from simbench.errors import ConfigError
 
     net = tmp_path / "city.net.xml"

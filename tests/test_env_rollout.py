@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from simbench.cli import main
-from simbench.env.rollout import (
+from simbench.env.rollouts.rollout import (
     REPORTED,
     RolloutSpec,
     bootstrap_ci,
@@ -131,7 +131,7 @@ def test_cli_errors_are_one_line(capsys):
 def test_summary_pairs_skip_metrics_missing_in_either_episode() -> None:
     from types import SimpleNamespace
 
-    from simbench.env.rollout import summarize
+    from simbench.env.rollouts.rollout import summarize
 
     rows = [
         {"episode": e, "variant": v, "reason": "time_limit", **dict.fromkeys(REPORTED, 1.0)}
@@ -150,8 +150,8 @@ def test_summary_pairs_skip_metrics_missing_in_either_episode() -> None:
 def _failing_first_starts(monkeypatch: pytest.MonkeyPatch, failures: int) -> list[int]:
     """Make the SUMO backend's first `failures` starts fail as a dense network's do (every
     traffic draw blocked); returns the list of start calls, for the assertions."""
-    from simbench.env.backend import SimulatorError
-    from simbench.env.sumo_backend import SumoBackend
+    from simbench.env.backends.base import SimulatorError
+    from simbench.env.backends.sumo import SumoBackend
 
     calls: list[int] = []
     real = SumoBackend.start

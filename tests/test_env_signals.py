@@ -11,19 +11,13 @@ import numpy as np
 import pytest
 
 import simbench.env  # noqa: F401  (registers the ids)
-from simbench.env.planner import LanePlanner, with_stop_lines
-from simbench.env.rollout import episode_seeds
-from simbench.env.route import RouteGraph
-from simbench.env.signals import (
-    GREEN,
-    RED,
-    YELLOW,
-    CrossingWatch,
-    NetworkLinks,
-    signal_state,
-)
+from simbench.env.backends.route import RouteGraph
+from simbench.env.backends.signals import CrossingWatch, NetworkLinks
+from simbench.env.rollouts.rollout import episode_seeds
 from simbench.metrics.safety import LaneMatch, RedLight, RoadContext, SafetyFrame
+from simbench.planning.lane import LanePlanner, with_stop_lines
 from simbench.roads.sumo_net import read_net
+from simbench.traffic.signals import GREEN, RED, YELLOW, signal_state
 from tests.sumo_nets import cached_net
 
 

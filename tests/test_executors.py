@@ -73,7 +73,7 @@ def test_ray_generate_gives_the_bytes_of_a_local_run(ray_cluster, tmp_path, caps
 
 
 def test_ray_rollouts_give_the_results_of_a_local_run(ray_cluster):
-    from simbench.env.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
+    from simbench.env.rollouts.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
     from tests.test_env_rollout import TINY
 
     spec = RolloutSpec(

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from simbench.cli import main
-from simbench.env.rollout_journal import journal_path
+from simbench.env.rollouts.journal import journal_path
 
 SMALL = [
     "-p", 'road_source="procedural"', "-p", "road_params={num_blocks=2}", "-p", "road_seed=0",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from simbench.env import planner_kernels as kernels
+from simbench.planning import kernels
 
 
 def _paths(rng: np.random.Generator, n: int, t: int) -> np.ndarray:
@@ -107,8 +107,8 @@ def test_first_departure_is_the_earliest_touch_in_every_sample():
 
 
 def test_centerline_chain_follows_the_waypoint_at_a_fork():
-    from simbench.env.planner import PlannerConfig
-    from simbench.env.planner_path import reference_path
+    from simbench.planning.config import PlannerConfig
+    from simbench.planning.path import reference_path
     from simbench.roads.types import MapClass
 
     x = np.linspace(-10.0, 10.0, 20)

@@ -274,7 +274,7 @@ def test_env_forecaster_feeds_anchors_and_invariant_features(tmp_path, monkeypat
     import gymnasium as gym
 
     import simbench.env  # noqa: F401
-    from simbench.env.forecasters import PredictorForecaster
+    from simbench.env.perception.forecasters import PredictorForecaster
     from simbench.models.predictor.run import PredictorRunConfig, write_untrained_run
     from tests.test_env_models import SMALL
 

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from simbench.env.sumo_backend import SumoEnvConfig
+from simbench.env.backends.sumo import SumoEnvConfig
 from simbench.errors import ConfigError
 from simbench.metrics.safety import LaneMatch, SafetyFrame, TrafficNearby
 from simbench.roads import RoadBuild, make_road_source

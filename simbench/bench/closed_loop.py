@@ -9,7 +9,7 @@ each head can express (``observation-det``: means only; ``observation-iid``: per
 variances; ``observation-lrpd``: the exact low-rank-plus-diagonal covariance). The env's
 built-in planner drives.
 
-The episodes are run by `simbench.env.rollout` (paired: episode i of every variant has the
+The episodes are run by `simbench.env.rollouts.rollout` (paired: episode i of every variant has the
 same road, traffic, noise and planner seeds; spawned workers, one thread each, so the result
 does not depend on their number). Per variant: collision and off-road rates, the composite
 score, each with its 95 % bootstrap interval, the episode count, and the paired differences
@@ -60,7 +60,7 @@ def variant_env_config(
     preset: Preset, variant: str, predictor: Path, mapper: Path | None
 ) -> dict[str, Any]:
     """The env config keys of one variant: its map source and its predictor."""
-    from simbench.env.rollout import forecaster_config, variant_config
+    from simbench.env.rollouts.rollout import forecaster_config, variant_config
 
     return {
         **variant_config(map_source(preset, variant, mapper)),
@@ -78,7 +78,7 @@ def rollout_spec(
     seed: int,
 ):
     """The `RolloutSpec` of `variants` = {name: (bench variant, ℓ or None)} under `preset`."""
-    from simbench.env.rollout import RolloutSpec
+    from simbench.env.rollouts.rollout import RolloutSpec
 
     rows = []
     for name, (v, ell) in variants.items():
@@ -115,7 +115,7 @@ def compact(variant: dict[str, Any], baseline: str) -> dict[str, Any]:
 def run(spec, workers: int, progress: bool, executor: str = "local") -> list[dict[str, Any]]:
     """Every episode of `spec`: by `workers` workers of `executor`, or inline for one local
     worker (a pool's start-up costs more than the tiny runs take; the results are the same)."""
-    from simbench.env.rollout import run_episode, run_rollouts, validate
+    from simbench.env.rollouts.rollout import run_episode, run_rollouts, validate
 
     if workers > 1 or executor != "local":
         return run_rollouts(spec, workers=workers, progress=progress, executor=executor)
@@ -142,7 +142,7 @@ def evaluate_closed_loop(
     One rollout for the main table and one for the whole sweep (every (variant, ℓ) a variant
     of it, so all ℓ share their episodes' roads and traffic).
     """
-    from simbench.env.rollout import summarize
+    from simbench.env.rollouts.rollout import summarize
 
     args = (predictors, mappers, map_rank)
     main = rollout_spec(

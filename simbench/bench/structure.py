@@ -10,7 +10,7 @@ env's map is the corruptor's observation, the same means in every variant, with
   reads the map's uncertainty only through the observation's covariance, so on these maps it
   is exactly an uncertainty-blind planner on the same means;
 
-on the same episodes (road, traffic, noise and planner seeds, `simbench.env.rollout`), with
+on the same episodes (road, traffic, noise and planner seeds, `simbench.env.rollouts.rollout`), with
 constant-velocity forecasts (which ignore the map: the planner is the only reader of the
 uncertainty) and the built-in planner. Per cell: each variant's collision / off-road rates and
 score with 95 % bootstrap intervals, and the paired differences lrpd − iid, iid − none and
@@ -101,7 +101,7 @@ def cell_noise(scenario: str, length_scale: float, amplitude: float) -> dict[str
 def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -> dict[str, Any]:
     """Paired a − b per metric over the episodes where both ran: mean, 95 % CI, n, sd and the
     n for a CI half-width of `half_width` (None when every pair tied: no spread to go by)."""
-    from simbench.env.rollout import bootstrap_ci
+    from simbench.env.rollouts.rollout import bootstrap_ci
 
     by = {
         v: {r["episode"]: r for r in rows if r["variant"] == v and "failed" not in r}
@@ -134,7 +134,7 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -
 
 def rates(rows: list[dict[str, Any]], variant: str, rng) -> dict[str, Any]:
     """Mean and 95 % bootstrap interval of each metric of `variant` over its episodes."""
-    from simbench.env.rollout import bootstrap_ci
+    from simbench.env.rollouts.rollout import bootstrap_ci
 
     vals = [r for r in rows if r["variant"] == variant and "failed" not in r]
     out = {}
@@ -181,7 +181,7 @@ def run_cell(
 ) -> dict[str, Any]:
     """One cell: every variant on the same `grid.episodes` episodes (see the module doc);
     `env`: further env config every variant shares (e.g. road_params)."""
-    from simbench.env.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
+    from simbench.env.rollouts.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
 
     shared = {
         "scenario": scenario,

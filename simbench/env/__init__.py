@@ -8,9 +8,15 @@
 
 Ids: ``simbench/ClosedLoop-v0`` (default backend SUMO; ``config["backend"]`` chooses),
 ``simbench/ClosedLoop-SUMO-v0`` and ``simbench/ClosedLoop-Highway-v0`` (highway-env's
-highway-v0 road and traffic). The built-in planner is `simbench.env.planner.LanePlanner`.
+highway-v0 road and traffic). The built-in planner is `simbench.planning.lane.LanePlanner`.
 ``gym.make_vec(id, num_envs, config=...)`` gives `simbench.env.vector.ClosedLoopVectorEnv`,
 which batches a trained mapper's and predictor's calls across its envs.
+
+Here: the env core (`env`, `config`, `spaces`, `errors`, `history`, `kinematics`, `vector`);
+`backends/` the traffic simulators and what the env reads of their networks; `perception/`
+the map estimators and forecasters; `rollouts/` paired rollouts and ``simbench rollout``.
+Planners live below, in `simbench.planning`. Importing the env imports no torch: a trained
+mapper or predictor imports it when it is built.
 """
 
 from __future__ import annotations

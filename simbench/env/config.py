@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from simbench.config import check_choice, check_range
+from simbench.env.backends import ENV_BACKENDS
 from simbench.env.kinematics import BicycleModel
+from simbench.env.perception.forecasters import FORECASTERS
+from simbench.env.perception.map_estimators import MAP_ESTIMATORS
 from simbench.errors import ConfigError
 
-MAP_ESTIMATORS = ("oracle", "observation", "mapper")
-DEFAULT_MIN_SCORE = 0.3
 MAP_UNCERTAINTY = ("full", "diag", "none")
-FORECASTERS = ("oracle", "constant_velocity", "predictor")
 STEP_S = 0.1
 
 
@@ -59,7 +59,7 @@ class RewardConfig:
 class ClosedLoopConfig:
     """Closed-loop env configuration.
 
-    backend: "sumo" or "highway" (`simbench.env.backend.ENV_BACKENDS`).
+    backend: "sumo" or "highway" (a name in `simbench.env.backends.ENV_BACKENDS`).
     scenario: a built-in scenario name or a TOML path; gives the road source, the noise
         profile, the BEV range and N, the points per polyline.
     road_source / road_params: replace the scenario's road (e.g. "highway" with
@@ -76,8 +76,9 @@ class ClosedLoopConfig:
     map_rank: R, low-rank columns per map element in the observation.
     num_modes: K forecast modes.
     agent_radius_m: other vehicles farther than this from the ego are not observed.
-    map_estimator: "oracle" (ground-truth patch), "observation" (the corrupted observation with
-        its exact covariance) or "mapper" (a trained mapper, `mapper_run`).
+    map_estimator: a name in `MAP_ESTIMATORS` (`simbench.env.perception.map_estimators`); built
+        in: "oracle" (ground-truth patch), "observation" (the corrupted observation with its
+        exact covariance) and "mapper" (a trained mapper, `mapper_run`).
     map_uncertainty: what reaches the observation of the estimate's uncertainty: "full"
         (low-rank + diagonal), "diag" (the diagonal only) or "none" (means only).
     map_update_s: perception and map estimation run every map_update_s seconds (a whole
@@ -89,8 +90,9 @@ class ClosedLoopConfig:
     mapper_run: a trained mapper run directory (map_estimator = "mapper" only).
     min_score: mapper queries scoring below this are dropped (map_estimator = "mapper" only;
         default 0.3).
-    forecaster: "oracle" (constant velocity of the true states), "constant_velocity" (from
-        the last two history positions) or "predictor" (a trained predictor, `predictor_run`).
+    forecaster: a name in `FORECASTERS` (`simbench.env.perception.forecasters`); built in:
+        "oracle" (constant velocity of the true states), "constant_velocity" (from the last two
+        history positions) and "predictor" (a trained predictor, `predictor_run`).
     predictor_run: a finished predictor run directory (forecaster = "predictor" only).
     include_agent_states: add the agents' current [x, y, yaw, vx, vy] to the observation.
     terminate_on_collision / terminate_on_offroad: end the episode when the ego hits a
@@ -133,9 +135,6 @@ class ClosedLoopConfig:
     kinematics: BicycleModel = field(default_factory=BicycleModel)
 
     def __post_init__(self) -> None:
-        from simbench.env.backend import ENV_BACKENDS, import_builtin_backends
-
-        import_builtin_backends()
         check_choice("backend", self.backend, ENV_BACKENDS.names())
         check_range("episode_s", self.episode_s, STEP_S, 3600.0)
         for name in ("history_s", "horizon_s", "map_update_s"):
@@ -156,9 +155,9 @@ class ClosedLoopConfig:
                     f"min_score is only used with map_estimator = 'mapper' "
                     f"(got {self.map_estimator!r})"
                 )
-        check_choice("map_estimator", self.map_estimator, MAP_ESTIMATORS)
+        check_choice("map_estimator", self.map_estimator, MAP_ESTIMATORS.names())
         check_choice("map_uncertainty", self.map_uncertainty, MAP_UNCERTAINTY)
-        check_choice("forecaster", self.forecaster, FORECASTERS)
+        check_choice("forecaster", self.forecaster, FORECASTERS.names())
         if self.road_seed is not None:
             check_range("road_seed", self.road_seed, 0, 2**63 - 1)
         if self.road_params is not None and self.road_source is None:

@@ -11,11 +11,11 @@ padded map estimate with its uncertainty, and the padded forecasts (`simbench.en
 episode summary with the composite score (`simbench.metrics.safety`).
 
 Navigation: at reset a route is planned on the ground-truth lane graph (avoiding dead ends
-and turnarounds, `simbench.env.route`); the observation's ``route`` is the point 25 m ahead on
-it, the only ground truth the ego gets besides the lane's speed limit and the traffic lights'
-stop lines on the route ahead with their states (``signal_*``, SUMO backend,
-`simbench.env.signals`). If the ego strays more than 3 m from the route, a new one is planned
-from where it is. Entering a connection on red counts as a red-light violation.
+and turnarounds, `simbench.env.backends.route`); the observation's ``route`` is the point 25 m
+ahead on it, the only ground truth the ego gets besides the lane's speed limit and the traffic
+lights' stop lines on the route ahead with their states (``signal_*``, SUMO backend,
+`simbench.env.backends.signals`). If the ego strays more than 3 m from the route, a new one is
+planned from where it is. Entering a connection on red counts as a red-light violation.
 
 Episode end: terminated on a collision, on the ego's centre leaving the drivable area (both
 switchable), or at the end of a dead-end lane (no successor but turnarounds; "end_of_road":
@@ -24,7 +24,7 @@ truncated after `episode_s`.
 `step` after the end raises `EpisodeStateError`; `reset` starts a new episode.
 
 Model calls: `step_requests` is `step` as a generator that yields its map-estimate and
-forecast calls as requests (`simbench.env.requests`); `step` answers them one by one, the
+forecast calls as requests (`simbench.env.perception.requests`); `step` answers them one by one, the
 vector env (`simbench.env.vector`) batches them across its envs.
 
 Seeds: ``reset(seed=s)`` spawns independent road, traffic and noise seeds from
@@ -43,21 +43,16 @@ import numpy as np
 
 from simbench.config import from_dict, to_dict
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.backend import DT, Frame, SimulatorError, make_backend
+from simbench.env.backends.base import DT, Frame, SimulatorError, make_backend
+from simbench.env.backends.roads import cached_build
+from simbench.env.backends.route import Route, RouteGraph
+from simbench.env.backends.signals import CrossingWatch, NetworkLinks, observe_signals
 from simbench.env.config import ClosedLoopConfig
 from simbench.env.errors import EpisodeStateError, InvalidActionError
-from simbench.env.forecasters import (
-    FORECASTERS,
-    ForecastArrays,
-    Forecaster,
-    PredictorForecaster,
-)
 from simbench.env.history import TrackHistory
-from simbench.env.map_estimators import MAP_ESTIMATORS, MapEstimator, carry_map
-from simbench.env.requests import ForecastRequest, MapRequest, Requests, serve
-from simbench.env.roads import cached_build
-from simbench.env.route import Route, RouteGraph
-from simbench.env.signals import CrossingWatch, NetworkLinks, observe_signals
+from simbench.env.perception.forecasters import FORECASTERS, ForecastArrays, Forecaster
+from simbench.env.perception.map_estimators import MAP_ESTIMATORS, MapEstimator, carry_map
+from simbench.env.perception.requests import ForecastRequest, MapRequest, Requests, serve
 from simbench.env.spaces import (
     action_space,
     clip_observation,
@@ -163,13 +158,7 @@ class ClosedLoopEnv(gym.Env):
         return cls.create(self.config, self.noise, self.bev, self.num_points)
 
     def _make_forecaster(self) -> Forecaster:
-        cfg = self.config
-        if cfg.forecaster == "predictor":
-            assert cfg.predictor_run is not None
-            return PredictorForecaster(
-                cfg.num_modes, cfg.future_steps, cfg.history_steps, cfg.predictor_run, DT
-            )
-        return FORECASTERS.get(cfg.forecaster)(cfg.num_modes, cfg.future_steps, DT)
+        return FORECASTERS.get(self.config.forecaster).create(self.config, DT)
 
     # --- gymnasium API ----------------------------------------------------------------------
     def reset(

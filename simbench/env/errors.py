@@ -1,6 +1,6 @@
 """Errors of the closed-loop env (all `SimbenchError`s: the CLI prints one line)."""
 
-from simbench.env.backend import SimulatorError
+from simbench.env.backends.base import SimulatorError
 from simbench.errors import SimbenchError
 
 

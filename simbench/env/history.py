@@ -7,8 +7,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from simbench.env.backend import Frame
-from simbench.env.forecasters import AgentHistory
+from simbench.env.backends.base import Frame
+from simbench.env.perception.forecasters import AgentHistory
 from simbench.geometry import rotation, wrap_angle
 
 

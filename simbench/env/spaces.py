@@ -30,7 +30,7 @@ signal_distance       (S,)            metres to it along the route
 ====================  ==============  ========================================================
 
 S = max_signals. Signals come from the SUMO backend's traffic lights
-(`simbench.env.signals`); other backends leave them empty.
+(`simbench.env.backends.signals`); other backends leave them empty.
 
 Action: Box([−max_brake, −max_steer], [max_accel, max_steer]) float32 — longitudinal
 acceleration (m/s²) and front steering angle (rad) of the bicycle model.
@@ -44,8 +44,8 @@ import numpy as np
 from gymnasium import spaces
 
 from simbench.env.config import ClosedLoopConfig
-from simbench.env.signals import SIGNAL_STATES
 from simbench.perception.config import NUM_CLASSES
+from simbench.traffic.signals import SIGNAL_STATES
 
 EGO_FIELDS = ("speed", "accel", "steering", "yaw_rate", "speed_limit", "length", "width")
 

@@ -11,8 +11,8 @@ process (libsumo allows one simulation per process); a step advances all of them
 through `ClosedLoopEnv.step_requests`: a worker runs its env's step until it needs a learned
 model — the mapper on a perception frame, the predictor every step — and sends that request
 here, where the requests of all workers are answered by one forward
-(`simbench.env.requests.serve_batch`: the scenes padded to the most agents and map elements),
-and the answers go back. Everything else (simulation, corruptor, an observation map,
+(`simbench.env.perception.requests.serve_batch`: the scenes padded to the most agents and map
+elements), and the answers go back. Everything else (simulation, corruptor, an observation map,
 constant-velocity forecasts, resets) runs in the workers as in `ClosedLoopEnv`.
 
 Determinism: an env's episode depends on its own seed and actions only, and a vector env
@@ -45,7 +45,7 @@ from gymnasium.vector.utils import (
 
 from simbench.env.env import ClosedLoopEnv, HighwayClosedLoopEnv, SumoClosedLoopEnv
 from simbench.env.errors import EpisodeStateError, InvalidActionError
-from simbench.env.requests import ForecastRequest, MapRequest, Request, serve_batch
+from simbench.env.perception.requests import ForecastRequest, MapRequest, Request, serve_batch
 from simbench.errors import ConfigError, SimbenchError
 
 _KINDS = {"map": MapRequest, "forecast": ForecastRequest}

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from simbench.env.signals import Link, NetworkLinks, route_signals
+from simbench.env.backends.signals import Link, NetworkLinks, route_signals
 from simbench.roads.types import RoadMap
 
 REACH_CAP_M = 2000.0

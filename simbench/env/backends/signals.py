@@ -5,9 +5,7 @@ the stop lines the ego crosses.
 A connection is identified as the lane graph links lanes: ``(from lane id, successor id)``,
 the successor being the connection's first junction-internal lane where the network has them,
 else its target lane (`simbench.roads.sumo_net`). Signal states are SUMO's link characters
-(``trafficlight.getRedYellowGreenState``), reduced to `SIGNAL_STATES`: ``r`` and ``u``
-(red-yellow, before green) are red, ``y``/``Y`` yellow, ``G``/``g``/``s`` green (``s``: a
-green arrow that requires stopping first), ``o``/``O`` (off, blinking) are ``off``.
+reduced to the codes of `simbench.traffic.signals`.
 """
 
 from __future__ import annotations
@@ -16,18 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SIGNAL_STATES = ("red", "yellow", "green", "off")
-RED, YELLOW, GREEN, OFF = range(4)
-_STATE_OF = {"r": RED, "u": RED, "y": YELLOW, "Y": YELLOW, "G": GREEN, "g": GREEN, "s": GREEN}
+from simbench.traffic.signals import OFF, RED, signal_state
+
 # Stop lines farther ahead on the route than this are not observed.
 SIGNAL_RANGE_M = 100.0
 
 Link = tuple[str, str]  # (from lane id, successor lane id)
-
-
-def signal_state(char: str) -> int:
-    """The `SIGNAL_STATES` index of one SUMO link character."""
-    return _STATE_OF.get(char, OFF)
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,17 +126,11 @@ class CrossingWatch:
 
 
 __all__ = [
-    "GREEN",
-    "OFF",
-    "RED",
     "SIGNAL_RANGE_M",
-    "SIGNAL_STATES",
-    "YELLOW",
     "CrossingWatch",
     "Link",
     "NetworkLinks",
     "RouteSignal",
     "observe_signals",
     "route_signals",
-    "signal_state",
 ]

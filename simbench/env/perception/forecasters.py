@@ -28,7 +28,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 
@@ -73,6 +73,20 @@ class ForecastArrays:
     scale: np.ndarray
 
 
+class ForecasterSettings(Protocol):
+    """What `Forecaster.create` is given of the env's config (a `ClosedLoopConfig`, which
+    validates the names against `FORECASTERS` and so sits above this module)."""
+
+    @property
+    def num_modes(self) -> int: ...
+    @property
+    def future_steps(self) -> int: ...
+    @property
+    def history_steps(self) -> int: ...
+    @property
+    def predictor_run(self) -> str | None: ...
+
+
 class Forecaster(ABC):
     """History + map estimate -> `ForecastArrays` with K modes over F steps of `dt`."""
 
@@ -85,6 +99,11 @@ class Forecaster(ABC):
         self.num_modes = num_modes
         self.future_steps = future_steps
         self.dt = dt
+
+    @classmethod
+    def create(cls, config: ForecasterSettings, dt: float) -> Forecaster:
+        """Build from the env's config (what `ClosedLoopEnv` calls)."""
+        return cls(config.num_modes, config.future_steps, dt)
 
     @abstractmethod
     def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays: ...
@@ -178,6 +197,14 @@ class PredictorForecaster(Forecaster):
         self.max_agents = mc.max_agents
         self.invariant = mc.map_uncertainty == "invariant"
         self.anchors = mc.lane_anchor
+
+    @classmethod
+    def create(cls, config: ForecasterSettings, dt: float) -> Forecaster:
+        if not config.predictor_run:
+            raise ConfigError("forecaster = 'predictor' needs predictor_run")
+        return cls(
+            config.num_modes, config.future_steps, config.history_steps, config.predictor_run, dt
+        )
 
     def _extras(self, history: AgentHistory, m: MapEstimate, a1: int, pad, t) -> dict:
         """The invariant covariance features and the lane anchors, for predictors that read
@@ -316,6 +343,7 @@ __all__ = [
     "ConstantVelocity",
     "ForecastArrays",
     "Forecaster",
+    "ForecasterSettings",
     "OracleVelocity",
     "PredictorForecaster",
 ]

@@ -1,5 +1,5 @@
-"""Compiled inner loops of the planner: its risks (`simbench.env.planner_risk`) and the
-choice of the centerline to follow (`simbench.env.planner_path`).
+"""Compiled inner loops of the planner: its risks (`simbench.planning.risk`) and the
+choice of the centerline to follow (`simbench.planning.path`).
 
 The risks are small arrays — 25 candidates × 30 steps × a few dozen (agent, mode) pairs or
 (disc, segment) pairs — so numpy spends its time on per-call overhead and (…, 3, 3, 2)

@@ -60,126 +60,25 @@ Randomness (the map samples) comes only from the generator given to the construc
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from simbench.config import check_range, from_dict
-from simbench.env import planner_kernels as kernels
-from simbench.env.planner_candidates import DT as _DT
-from simbench.env.planner_candidates import (
+from simbench.config import from_dict
+from simbench.planning import kernels
+from simbench.planning.candidates import DT as _DT
+from simbench.planning.candidates import (
     _lateral_accel,
     _longitudinal_accel,
     candidate_factors,
     candidates,
 )
-from simbench.env.planner_path import STEP_M as _STEP_M
-from simbench.env.planner_path import _curve_speed, _project, reference_path
-from simbench.env.planner_risk import collision_risk, departure_risk
-from simbench.env.signals import RED, YELLOW
-from simbench.errors import ConfigError
-from simbench.registry import Registry
+from simbench.planning.config import PLANNERS, Plan, PlannerConfig
+from simbench.planning.path import STEP_M as _STEP_M
+from simbench.planning.path import _curve_speed, _project, reference_path
+from simbench.planning.risk import collision_risk, departure_risk
+from simbench.traffic.signals import RED, YELLOW
 
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """Built-in planner settings (metres, seconds, m/s, m/s², rad).
-
-    lateral_offsets: candidate offsets from the reference path, left > 0.
-    speed_factors: candidate target speeds as fractions of the desired speed.
-    max_speed: cap on the desired speed. max_lat_accel: curve speed limit.
-    max_accel / max_decel: the candidates' speed-change rates; accel_time_s: time to reach the
-        target speed at most. lateral_time_s: duration of the lateral manoeuvre.
-    map_samples: S, map samples for the departure risk.
-    *_weight: cost weights (module docstring). margin_m: added to footprints.
-    lane_half_width: shift from a divider/boundary to the lane centre when no centerline.
-    centerline_search_m: centerlines farther than this from the ego are not followed.
-    lookahead_time_s / min_lookahead_m: pure pursuit look-ahead. speed_gain: 1/s.
-    max_jerk: rate limit of the commanded acceleration, m/s³; max_brake_jerk replaces it
-        for braking when the chosen candidate's collision risk exceeds emergency_risk or it
-        is a hard stop.
-        max_steer_rate: rad/s.
-    wheelbase: of the ego, for pure pursuit.
-    obey_signals: stop at red (and yellow) lights, module docstring.
-    """
-
-    lateral_offsets: tuple[float, ...] = (-0.6, -0.3, 0.0, 0.3, 0.6)
-    speed_factors: tuple[float, ...] = (0.0, 0.4, 0.7, 1.0)
-    max_speed: float = 15.0
-    max_lat_accel: float = 2.5
-    max_accel: float = 2.0
-    max_decel: float = 6.0
-    accel_time_s: float = 2.0
-    lateral_time_s: float = 3.0
-    map_samples: int = 16
-    collision_weight: float = 100.0
-    departure_weight: float = 30.0
-    progress_weight: float = 5.0
-    comfort_weight: float = 1.0
-    offset_weight: float = 2.0
-    switch_weight: float = 0.3
-    margin_m: float = 0.1
-    lane_half_width: float = 1.75
-    centerline_search_m: float = 4.0
-    lookahead_time_s: float = 0.6
-    min_lookahead_m: float = 3.0
-    speed_gain: float = 2.0
-    max_jerk: float = 4.0
-    max_brake_jerk: float = 10.0
-    emergency_risk: float = 0.3
-    max_steer_rate: float = 0.6
-    wheelbase: float = 2.7
-    obey_signals: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.lateral_offsets or not self.speed_factors:
-            raise ConfigError("planner.lateral_offsets and planner.speed_factors must be non-empty")
-        for i, v in enumerate(self.lateral_offsets):
-            check_range(f"planner.lateral_offsets[{i}]", v, -10.0, 10.0)
-        for i, v in enumerate(self.speed_factors):
-            check_range(f"planner.speed_factors[{i}]", v, 0.0, 1.5)
-        check_range("planner.max_speed", self.max_speed, 0.0, 60.0, lo_open=True)
-        for name in ("max_lat_accel", "max_accel", "max_decel", "accel_time_s", "lateral_time_s"):
-            check_range(f"planner.{name}", getattr(self, name), 0.0, 100.0, lo_open=True)
-        check_range("planner.map_samples", self.map_samples, 1, 4096)
-        for name in (
-            "collision_weight",
-            "departure_weight",
-            "progress_weight",
-            "comfort_weight",
-            "offset_weight",
-            "switch_weight",
-            "margin_m",
-        ):
-            check_range(f"planner.{name}", getattr(self, name), 0.0, 1e6)
-        check_range("planner.lane_half_width", self.lane_half_width, 0.5, 5.0)
-        check_range("planner.centerline_search_m", self.centerline_search_m, 0.5, 20.0)
-        check_range("planner.lookahead_time_s", self.lookahead_time_s, 0.0, 5.0)
-        check_range("planner.min_lookahead_m", self.min_lookahead_m, 0.5, 50.0)
-        check_range("planner.speed_gain", self.speed_gain, 0.0, 100.0, lo_open=True)
-        for name in ("max_jerk", "max_brake_jerk", "max_steer_rate"):
-            check_range(f"planner.{name}", getattr(self, name), 0.0, 1000.0, lo_open=True)
-        check_range("planner.emergency_risk", self.emergency_risk, 0.0, 1.0)
-        check_range("planner.wheelbase", self.wheelbase, 0.5, 10.0)
-
-
-@dataclass(frozen=True, eq=False)
-class Plan:
-    """The last decision, for inspection: candidate paths (C, T, 2) ego frame, speeds (C, T),
-    target offsets and speeds (C,), the cost terms (C,) and the chosen index."""
-
-    paths: np.ndarray
-    speeds: np.ndarray
-    offsets: np.ndarray
-    targets: np.ndarray
-    costs: dict[str, np.ndarray] = field(default_factory=dict)
-    choice: int = 0
-    reference: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    reference_source: str = "none"
-
-
-PLANNERS: Registry[type] = Registry("planner")
 # A yellow light stops the ego only where it can brake to the line at this rate (m/s²).
 STOP_DECEL = 3.0
 STOP_BOX = (1.0, 2.0)  # length, width (m) of a red light's virtual obstacle
@@ -235,6 +134,8 @@ class LanePlanner:
     (acceleration m/s², steering rad) the output is clipped to (default ±[6, 0.5] / [3, 0.5],
     the env's default box); `for_env` reads them from an env. rng: the map sampler's generator.
     """
+
+    Config: ClassVar[type] = PlannerConfig
 
     def __init__(
         self,
@@ -383,13 +284,4 @@ class LanePlanner:
         return action.astype(np.float32)
 
 
-__all__ = [
-    "PLANNERS",
-    "LanePlanner",
-    "Plan",
-    "PlannerConfig",
-    "candidates",
-    "collision_risk",
-    "departure_risk",
-    "reference_path",
-]
+__all__ = ["STOP_BOX", "STOP_DECEL", "LanePlanner", "with_stop_lines"]

@@ -45,8 +45,8 @@ from typing import Any
 import numpy as np
 
 from simbench.config import check_range
-from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
-from simbench.env.signals import NetworkLinks
+from simbench.env.backends.base import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
+from simbench.env.backends.signals import NetworkLinks
 from simbench.errors import ConfigError, InputFileError, SimbenchError
 from simbench.roads.source import RoadBuild
 from simbench.traffic.sumo import sumo_angle_to_heading
@@ -380,7 +380,7 @@ class SumoBackend(SimBackend):
 
 def network_links(ls: SumoConnection) -> NetworkLinks:
     """The turnarounds and traffic-light controlled connections of the loaded network, keyed
-    as the lane graph links lanes (`simbench.env.signals`)."""
+    as the lane graph links lanes (`simbench.env.backends.signals`)."""
     turnarounds = set()
     for lane in ls.lane.getIDList():
         if lane.startswith(":"):

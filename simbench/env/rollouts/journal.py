@@ -1,15 +1,15 @@
 """The per-episode journal of a `simbench rollout --out FILE` run (``FILE.progress.jsonl``).
 
-Line 1 is the run's fingerprint: everything that decides an episode's result (env id, the
-shared and per-variant env configs, the planner config, the root seed, simbench's version), not
-the number of episodes, since episode i does not depend on it. Every further line holds the
-rows of one finished episode (all its variants), appended and fsynced as soon as the episode
-is done, in whatever order episodes finish. A rerun with the same fingerprint runs only the
-episodes not in the journal, so a killed run (or a run that lost a worker) resumes where it
-stopped, and asking for more episodes extends a finished one; the results are those of an
-uninterrupted run, as every episode takes its seeds from its index. A torn or damaged line
-is dropped (that episode runs again); a journal of another run is an error naming the first
-differing key. The journal is removed once the results file is written.
+Line 1 is the run's fingerprint: everything that decides an episode's result (env id, the shared
+and per-variant env configs, the planner and its config, the root seed, simbench's version), not
+the number of episodes, since episode i does not depend on it. Every further line holds the rows
+of one finished episode (all its variants), appended and fsynced as soon as the episode is done,
+in whatever order episodes finish. A rerun with the same fingerprint runs only the episodes not
+in the journal, so a killed run (or a run that lost a worker) resumes where it stopped, and
+asking for more episodes extends a finished one; the results are those of an uninterrupted run,
+as every episode takes its seeds from its index. A torn or damaged line is dropped (that episode
+runs again); a journal of another run is an error naming the first differing key. The journal is
+removed once the results file is written.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from simbench import __version__
 from simbench.data.manifest import first_difference
 from simbench.errors import ConfigError
 from simbench.io import atomic_write_bytes
+from simbench.planning.config import DEFAULT_PLANNER
 
 JOURNAL_SUFFIX = ".progress.jsonl"
 
@@ -62,6 +63,8 @@ def rollout_fingerprint(spec: Any) -> dict[str, Any]:
         "planner": spec.planner,
         "seed": spec.seed,
     }
+    if spec.planner_name != DEFAULT_PLANNER:  # journals of the built-in one keep their fingerprint
+        fingerprint["planner_name"] = spec.planner_name
     inputs = input_digests(spec)
     if inputs:  # built-in roads read no file: their journals keep their fingerprint
         fingerprint["inputs"] = inputs

@@ -31,12 +31,11 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.config import DEFAULT_MIN_SCORE, ClosedLoopConfig
 from simbench.errors import ConfigError
 from simbench.geometry import rotation
 from simbench.perception.config import NoiseConfig
@@ -46,6 +45,19 @@ from simbench.roads.patch import BevRange, MapPatch
 
 if TYPE_CHECKING:  # torch is imported only by the mapper estimator, when it is built
     from simbench.models.mapper.model import Proposals
+
+
+DEFAULT_MIN_SCORE = 0.3  # the mapper estimator's score threshold when min_score is not set
+
+
+class EstimatorSettings(Protocol):
+    """What `MapEstimator.create` is given of the env's config (a `ClosedLoopConfig`, which
+    validates the names against `MAP_ESTIMATORS` and so sits above this module)."""
+
+    @property
+    def mapper_run(self) -> str | None: ...
+    @property
+    def min_score(self) -> float | None: ...
 
 
 class MapEstimator(ABC):
@@ -59,7 +71,7 @@ class MapEstimator(ABC):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         """Build from the env's config and scenario (what `ClosedLoopEnv` calls)."""
         return cls()
@@ -189,7 +201,7 @@ class ObservationMap(MapEstimator):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         white = noise.white.sigma**2 if noise.white.enabled else 0.0
         return cls(white)
@@ -241,7 +253,7 @@ class MapperMap(MapEstimator):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         if not config.mapper_run:
             raise ConfigError("map_estimator = 'mapper' needs mapper_run")
@@ -360,7 +372,9 @@ def carry_map(est: MapEstimate, seen_at: np.ndarray, pose: np.ndarray) -> MapEst
 
 
 __all__ = [
+    "DEFAULT_MIN_SCORE",
     "MAP_ESTIMATORS",
+    "EstimatorSettings",
     "MapEstimator",
     "MapperMap",
     "ObservationMap",

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from simbench.config import check_range
-from simbench.env.backend import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
+from simbench.env.backends.base import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
 from simbench.errors import ConfigError
 from simbench.roads.highway import (
     check_env_config,

@@ -4,7 +4,8 @@ A backend owns one traffic simulator for one episode at a time. ``start`` simula
 in which the simulator drives the ego too, and returns the last frames of it (the ego's and
 the agents' histories); from then on the env moves the ego with its own bicycle model and
 ``step`` places it and advances the traffic by one 0.1 s step. Backends register with
-``@ENV_BACKENDS.register(name)`` and say which road sources they run on.
+``@ENV_BACKENDS.register(name)`` and say which road sources they run on; `simbench.env.backends`
+imports the built-in ones.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from simbench.config import from_dict
-from simbench.env.signals import NetworkLinks
+from simbench.env.backends.signals import NetworkLinks
 from simbench.errors import SimbenchError
 from simbench.registry import Registry
 from simbench.roads.source import RoadBuild
@@ -36,7 +37,7 @@ class Frame:
     ids: (A,) int64, the other vehicles' ids, stable within an episode (first-seen order).
     position: (A, 2) centres; heading: (A,); velocity: (A, 2) of the centre; size: (A, 2).
     signals: traffic light id -> SUMO state string (one character per controlled link, see
-    `simbench.env.signals`); empty without traffic lights.
+    `simbench.env.backends.signals`); empty without traffic lights.
     """
 
     ego: np.ndarray
@@ -103,13 +104,9 @@ ENV_BACKENDS: Registry[type[SimBackend]] = Registry("env backend")
 
 
 def make_backend(name: str, params: dict[str, Any] | None = None) -> SimBackend:
-    """Build backend `name` from its `traffic` table."""
-    import_builtin_backends()
+    """Build backend `name` from its `traffic` table (the built-in backends are registered by
+    `simbench.env.backends`, which Python imports before this module)."""
     return ENV_BACKENDS.get(name).from_params(params or {})
-
-
-def import_builtin_backends() -> None:
-    from simbench.env import highway_backend, sumo_backend  # noqa: F401  (registers them)
 
 
 __all__ = ["DT", "ENV_BACKENDS", "Frame", "SimBackend", "SimulatorError", "make_backend"]

@@ -12,7 +12,8 @@ from typing import Any
 
 from simbench.cli_args import output_path, params_from_args, seed_type
 from simbench.config import check_range
-from simbench.env.rollout import (
+from simbench.env.rollouts.journal import RolloutJournal, journal_path, rollout_fingerprint
+from simbench.env.rollouts.rollout import (
     DEFAULT_VARIANTS,
     REPORTED,
     RolloutSpec,
@@ -24,10 +25,10 @@ from simbench.env.rollout import (
     summarize,
     variant_config,
 )
-from simbench.env.rollout_journal import RolloutJournal, journal_path, rollout_fingerprint
 from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
 from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.planning import DEFAULT_PLANNER
 from simbench.scenario import load_scenario
 
 ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
@@ -56,6 +57,7 @@ def _rollout(args: argparse.Namespace) -> int:
         planner=params_from_args(args.planner_param),
         episodes=args.episodes,
         seed=args.seed,
+        planner_name=args.planner,
     )
     journal = None
     if out is not None:  # resumable: finished episodes are journaled next to the results
@@ -82,6 +84,8 @@ def _rollout(args: argparse.Namespace) -> int:
         "wall_s": round(time.perf_counter() - start, 2),
         **summarize(results, spec),
     }
+    if args.planner != DEFAULT_PLANNER:  # a run of the built-in planner reads as it always did
+        summary["planner"] = args.planner
     summary = jsonable(summary)
     if out is not None:
         # Wall-clock times stay out of the file: the same command gives the same bytes, also
@@ -140,6 +144,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=sorted(ENV_IDS), default="sumo")
     p.add_argument(
         "--param", "-p", action="append", metavar="KEY=VALUE", help="env config key (TOML value)"
+    )
+    p.add_argument(
+        "--planner",
+        default=DEFAULT_PLANNER,
+        metavar="NAME",
+        help="the planner, a name in simbench.planning.PLANNERS (default %(default)s)",
     )
     p.add_argument(
         "--planner-param", action="append", metavar="KEY=VALUE", help="planner config key"

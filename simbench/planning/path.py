@@ -1,18 +1,14 @@
 """The planner's reference path from the estimated map: the centerline to follow, chained
 at junctions towards the navigation waypoint, or a shifted divider/boundary, resampled every
-`STEP_M` metres, and the ego's Frenet coordinates on it (see `simbench.env.planner`)."""
+`STEP_M` metres, and the ego's Frenet coordinates on it (see `simbench.planning.lane`)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from simbench.env import planner_kernels as kernels
+from simbench.planning import kernels
+from simbench.planning.config import PlannerConfig
 from simbench.roads.types import MapClass
-
-if TYPE_CHECKING:
-    from simbench.env.planner import PlannerConfig
 
 STEP_M = 1.0  # reference path resolution, metres
 

@@ -1,11 +1,11 @@
 """The planner's risks: collision against the forecast mixture and lane departure under
-samples of the map distribution (see `simbench.env.planner`)."""
+samples of the map distribution (see `simbench.planning.lane`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from simbench.env import planner_kernels as kernels
+from simbench.planning import kernels
 from simbench.roads.types import MapClass
 
 
@@ -24,7 +24,7 @@ def collision_risk(
 ) -> np.ndarray:
     """Risk (C,) of the candidates `paths` (C, T, 2) against the forecast mixture in `obs`:
     the most overlapping (agent, mode) probability mass at one time, which exceeds 1 where
-    several agents are close (`simbench.env.planner`).
+    several agents are close (`simbench.planning.lane`).
 
     An agent that stays put has no direction in its forecast: its heading is taken from
     ``obs["agent_state"]`` when the observation has it, else from the `reference` path (P, 2)

@@ -1,16 +1,12 @@
 """The planner's candidate trajectories: lateral offsets × target speeds along the reference
-path, and their comfort terms (see `simbench.env.planner`)."""
+path, and their comfort terms (see `simbench.planning.lane`)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from simbench.env import planner_kernels as kernels
-
-if TYPE_CHECKING:
-    from simbench.env.planner import PlannerConfig
+from simbench.planning import kernels
+from simbench.planning.config import PlannerConfig
 
 DT = 0.1  # s, the env step
 

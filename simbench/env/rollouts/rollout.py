@@ -2,9 +2,11 @@
 
 Episode i of every variant uses the same seeds, ``SeedSequence(root, spawn_key=(i,))``: one
 for the env (road, traffic, noise and route, see `ClosedLoopEnv.reset`) and one for the
-planner's map samples. The variants differ only in how the ego perceives the map, so
+planner's map samples. The planner is `RolloutSpec.planner_name` from `simbench.planning.PLANNERS`
+(the built-in lane planner by default), built per episode with `RolloutSpec.planner` as its
+config. The variants differ only in how the ego perceives the map, so
 differences between them are paired. A worker runs all variants of an episode in turn (their
-road is built once, `simbench.env.roads`); episodes are the tasks of a `simbench.executors`
+road is built once, `simbench.env.backends.roads`); episodes are the tasks of a `simbench.executors`
 executor (inline for one local worker, else spawned processes or Ray tasks, one libsumo each),
 with one BLAS/torch thread, so every episode's result is the same for any number of workers
 and either executor.
@@ -29,11 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from simbench.config import check_range
-from simbench.env.backend import SimulatorError
-from simbench.env.rollout_journal import RolloutJournal
+from simbench.config import check_choice, check_range
+from simbench.env.backends.base import SimulatorError
+from simbench.env.rollouts.journal import RolloutJournal
 from simbench.errors import ConfigError, SimbenchError
 from simbench.executors import make_executor
+from simbench.planning import DEFAULT_PLANNER, PLANNERS
 
 BOOTSTRAP_RESAMPLES = 2000
 REPORTED = (
@@ -85,7 +88,8 @@ def forecaster_config(predictor: str) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class RolloutSpec:
-    """What to run: variants (name, env config), shared env config, planner config."""
+    """What to run: variants (name, env config), shared env config, the planner's config
+    (`planner`, keys of its `Config`) and name (`planner_name`, in `PLANNERS`)."""
 
     variants: tuple[tuple[str, dict[str, Any]], ...]
     env_id: str = "simbench/ClosedLoop-v0"
@@ -93,8 +97,10 @@ class RolloutSpec:
     planner: dict[str, Any] = field(default_factory=dict)
     episodes: int = 10
     seed: int = 0
+    planner_name: str = DEFAULT_PLANNER
 
     def __post_init__(self) -> None:
+        check_choice("planner_name", self.planner_name, PLANNERS.names())
         if not self.variants:
             raise ConfigError("a rollout needs at least one variant")
         names = [n for n, _ in self.variants]
@@ -121,9 +127,8 @@ def validate(spec: RolloutSpec) -> None:
 
     import simbench.env  # noqa: F401  (registers the ids)
     from simbench.config import from_dict
-    from simbench.env.planner import PlannerConfig
 
-    from_dict(PlannerConfig, spec.planner, "planner")
+    from_dict(PLANNERS.get(spec.planner_name).Config, spec.planner, "planner")
     for v in range(len(spec.variants)):
         gym.make(spec.env_id, config=spec.config_of(v)).close()
 
@@ -137,8 +142,8 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
     import gymnasium as gym
 
     import simbench.env  # noqa: F401
-    from simbench.env.planner import LanePlanner
 
+    planner_cls = PLANNERS.get(spec.planner_name)
     env_seed, planner_seed = episode_seeds(spec.seed, episode)
     out = []
     for v, (name, _) in enumerate(spec.variants):
@@ -146,7 +151,7 @@ def run_episode(spec: RolloutSpec, episode: int) -> list[dict[str, Any]]:
         env = _ENVS.get(key)
         if env is None:
             env = _ENVS[key] = gym.make(spec.env_id, config=spec.config_of(v))
-        planner = LanePlanner.for_env(env, spec.planner, np.random.default_rng(planner_seed))
+        planner = planner_cls.for_env(env, spec.planner, np.random.default_rng(planner_seed))
         start = time.perf_counter()
         row: dict[str, Any] = {"variant": name, "episode": episode, "env_seed": env_seed}
         try:
@@ -202,7 +207,7 @@ def run_rollouts(
     `ray_address` or ``$RAY_ADDRESS``, else on a local Ray instance; `simbench.executors`).
 
     journal: episodes found in it are not run again, and every episode run is recorded in it
-    as it finishes (`simbench.env.rollout_journal`); rows are then in `jsonable` form."""
+    as it finishes (`simbench.env.rollouts.journal`); rows are then in `jsonable` form."""
     check_range("workers", workers, 1, 1024)
     runner = make_executor(executor, workers, address=ray_address)
     validate(spec)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.forecasters import AgentHistory, ForecastArrays, Forecaster
-from simbench.env.map_estimators import MapEstimator
+from simbench.env.perception.forecasters import AgentHistory, ForecastArrays, Forecaster
+from simbench.env.perception.map_estimators import MapEstimator
 from simbench.perception.observation import Observation
 from simbench.roads.patch import MapPatch
 
