@@ -6,7 +6,8 @@ A run directory holds
 - ``checkpoints/step-<n>/``: resumable checkpoints (`simbench.models.checkpoint`);
 - ``log.csv`` (+ ``tensorboard/`` when installed): one row per step;
 - ``model.safetensors`` + ``model.json``: the final weights and the model config, written
-  when training finishes (what `simbench eval|plot|export mapper` read).
+  when training finishes (what `simbench eval|plot|export mapper` read, through
+  `simbench.models.mapper.run`). The LR, κ and frame-order schedules: `simbench.train.schedules`.
 
 Determinism: the model is initialised, and dropout draws, from a torch RNG seeded with the
 run's seed (the global RNG is saved and restored around training, and its state is part of
@@ -29,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
@@ -49,6 +49,7 @@ from simbench.models.mapper.model import Mapper, Proposals, count_parameters
 from simbench.models.mapper.run import FINAL_META, FINAL_WEIGHTS, build_mapper
 from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
+from simbench.train.schedules import epoch_order, kappa_at, lr_at
 
 RUN_FILE = "run.json"
 # Query embeddings and reference points are not weight-decayed (as DETR's query embeddings).
@@ -110,50 +111,6 @@ def collate(frames: list[Any]) -> dict:
     from simbench.data import collate_keyframes
 
     return collate_keyframes(frames)
-
-
-def lr_at(step: int, total_steps: int, cfg: MapperConfig) -> float:
-    """Linear warm-up over `warmup_steps`, then cosine decay to `min_lr_ratio * lr`."""
-    t = cfg.train
-    warm = min(t.warmup_steps, max(total_steps - 1, 0))
-    if step < warm:
-        return t.lr * (step + 1) / warm
-    span = max(total_steps - warm, 1)
-    progress = min((step - warm) / span, 1.0)
-    lo = t.lr * t.min_lr_ratio
-    return lo + (t.lr - lo) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
-def kappa_at(epoch_progress: float, cfg: MapperConfig) -> float:
-    """kappa = 0 for `kappa_warmup_epochs`, then a linear ramp to 1 over `kappa_ramp_epochs`."""
-    t = cfg.train
-    if epoch_progress < t.kappa_warmup_epochs:
-        return 0.0
-    if t.kappa_ramp_epochs <= 0:
-        return 1.0
-    return min(1.0, (epoch_progress - t.kappa_warmup_epochs) / t.kappa_ramp_epochs)
-
-
-def epoch_order(
-    sizes: Sequence[int], weights: Sequence[float] | None, frames: int, seed: int, epoch: int
-) -> torch.Tensor:
-    """Indices into the concatenated datasets for one epoch, (frames,) int64.
-
-    Without weights: a permutation of all frames (truncated or repeated to `frames`). With
-    weights (one per dataset): frames drawn with replacement, dataset d with probability
-    weights[d] / sum(weights), uniformly within it.
-    """
-    g = torch.Generator().manual_seed(
-        int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
-    )
-    total = sum(sizes)
-    if weights is None:
-        reps = -(-frames // total)
-        return torch.cat([torch.randperm(total, generator=g) for _ in range(reps)])[:frames]
-    w = torch.cat(
-        [torch.full((n,), float(wd) / n, dtype=torch.float64) for n, wd in zip(sizes, weights)]
-    )
-    return torch.multinomial(w, frames, replacement=True, generator=g)
 
 
 @dataclass(frozen=True)
@@ -456,9 +413,6 @@ def write_final(model: Mapper, spec: RunSpec, out: Path, step: int) -> None:
 __all__ = [
     "RunSpec",
     "clip_gradients",
-    "epoch_order",
-    "kappa_at",
-    "lr_at",
     "mapper_proposals",
     "open_datasets",
     "parameter_groups",
