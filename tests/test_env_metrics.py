@@ -6,19 +6,11 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from simbench.metrics.safety import (
-    SAFETY_METRICS,
-    EpisodeScorer,
-    ForecastRecord,
-    RoadContext,
-    SafetyFrame,
-    box_corners,
-    boxes_overlap,
-    composite_score,
-    overlapping,
-    time_to_collision,
-)
-from simbench.metrics.safety import _gather as gather_positions
+from simbench.metrics.boxes import box_corners, boxes_overlap, overlapping, time_to_collision
+from simbench.metrics.road_context import RoadContext
+from simbench.metrics.safety.base import SAFETY_METRICS, ForecastRecord, SafetyFrame
+from simbench.metrics.safety.forecast import _gather as gather_positions
+from simbench.metrics.safety.scorer import EpisodeScorer, composite_score
 from simbench.roads.types import Lane, LaneGraph, MapClass, MapElement, RoadMap
 
 

@@ -14,7 +14,9 @@ import simbench.env  # noqa: F401  (registers the ids)
 from simbench.env.backends.route import RouteGraph
 from simbench.env.backends.signals import CrossingWatch, NetworkLinks
 from simbench.env.rollouts.rollout import episode_seeds
-from simbench.metrics.safety import LaneMatch, RedLight, RoadContext, SafetyFrame
+from simbench.metrics.road_context import LaneMatch, RoadContext
+from simbench.metrics.safety.base import SafetyFrame
+from simbench.metrics.safety.road import RedLight
 from simbench.planning.lane import LanePlanner, with_stop_lines
 from simbench.roads.sumo_net import read_net
 from simbench.traffic.signals import GREEN, RED, YELLOW, signal_state

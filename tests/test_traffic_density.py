@@ -10,7 +10,9 @@ import pytest
 
 from simbench.env.backends.sumo import SumoEnvConfig
 from simbench.errors import ConfigError
-from simbench.metrics.safety import LaneMatch, SafetyFrame, TrafficNearby
+from simbench.metrics.road_context import LaneMatch
+from simbench.metrics.safety.base import SafetyFrame
+from simbench.metrics.safety.traffic import TrafficNearby
 from simbench.roads import RoadBuild, make_road_source
 from simbench.traffic import Tracks, make_traffic_backend
 from simbench.traffic.density import ALONE_WARN_S

@@ -62,13 +62,9 @@ from simbench.env.spaces import (
 )
 from simbench.errors import ConfigError
 from simbench.geometry import ego_to_world, rotation, wrap_angle
-from simbench.metrics.safety import (
-    EpisodeScorer,
-    ForecastRecord,
-    LaneMatch,
-    RoadContext,
-    SafetyFrame,
-)
+from simbench.metrics.road_context import LaneMatch, RoadContext
+from simbench.metrics.safety.base import ForecastRecord, SafetyFrame
+from simbench.metrics.safety.scorer import EpisodeScorer
 from simbench.perception.config import NoiseConfig
 from simbench.perception.corruptor import Corruptor
 from simbench.roads.patch import PatchExtractor
