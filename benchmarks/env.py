@@ -68,7 +68,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import simbench.env  # noqa: E402, F401  (registers the ids)
-from simbench.env.planner import LanePlanner  # noqa: E402
+from simbench.planning.lane import LanePlanner  # noqa: E402
 
 REFERENCES = Path(__file__).resolve().parents[1] / "models/reference/quick"
 REFERENCE_MAPPER = REFERENCES / "mapper-lrpd"
@@ -288,7 +288,7 @@ def highway_v0(vehicles: int, seconds: float, seed: int) -> tuple[float, float]:
 
 def untrained_predictor(root: Path) -> Path:
     """A predictor run directory with the default config and random weights."""
-    from simbench.train.predictor import PredictorRunConfig, write_untrained_run
+    from simbench.models.predictor.run import PredictorRunConfig, write_untrained_run
 
     return write_untrained_run(PredictorRunConfig(), root)
 

@@ -16,9 +16,9 @@ from simbench.config import to_dict
 from simbench.errors import ConfigError
 from simbench.models.mapper.config import ModelConfig, mapper_config_from_dict
 from simbench.models.mapper.model import Mapper
+from simbench.models.mapper.run import load_mapper_run
 from simbench.models.mapper.sensor_inputs import evidence_maps
 from simbench.roads.patch import BevRange
-from simbench.train.mapper import load_mapper_run
 from tests.test_mapper_train import CONFIG
 from tests.test_varied import varied_data  # noqa: F401  (the module fixture)
 

@@ -3,10 +3,11 @@
 A run directory holds
 
 - ``run.json``: the resolved config, data directories, mix weights, seed and epochs;
-- ``checkpoints/step-<n>/``: resumable checkpoints (`simbench.train.checkpoint`);
+- ``checkpoints/step-<n>/``: resumable checkpoints (`simbench.models.checkpoint`);
 - ``log.csv`` (+ ``tensorboard/`` when installed): one row per step;
 - ``model.safetensors`` + ``model.json``: the final weights and the model config, written
-  when training finishes (what `simbench eval|plot|export mapper` read).
+  when training finishes (what `simbench eval|plot|export mapper` read, through
+  `simbench.models.mapper.run`). The LR, κ and frame-order schedules: `simbench.train.schedules`.
 
 Determinism: the model is initialised, and dropout draws, from a torch RNG seeded with the
 run's seed (the global RNG is saved and restored around training, and its state is part of
@@ -29,37 +30,30 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
 from simbench.config import to_dict
 from simbench.errors import ConfigError, DataError, InputFileError
 from simbench.io import atomic_write_bytes, atomic_write_json
-from simbench.models.mapper.config import (
-    MapperConfig,
-    ModelConfig,
-    follow_raster_channels,
-    mapper_config_from_dict,
-)
-from simbench.models.mapper.losses import mapper_loss
-from simbench.models.mapper.model import Mapper, Proposals, count_parameters
-from simbench.train.checkpoint import (
+from simbench.models.checkpoint import (
     latest_checkpoint,
-    list_checkpoints,
     save_checkpoint,
     sha256_bytes,
-    tensors_from_bytes,
     tensors_to_bytes,
 )
+from simbench.models.device import parse_device
+from simbench.models.mapper.config import MapperConfig, follow_raster_channels
+from simbench.models.mapper.losses import mapper_loss
+from simbench.models.mapper.model import Mapper, Proposals, count_parameters
+from simbench.models.mapper.run import FINAL_META, FINAL_WEIGHTS, build_mapper
 from simbench.train.distributed import DistContext, check_divisible, current_launch, distributed
 from simbench.train.logging import RunLogger
+from simbench.train.schedules import epoch_order, kappa_at, lr_at
 
 RUN_FILE = "run.json"
 # Query embeddings and reference points are not weight-decayed (as DETR's query embeddings).
 _NO_DECAY = frozenset({"inst_content", "pt_content", "inst_ref", "pt_ref"})
-FINAL_WEIGHTS = "model.safetensors"
-FINAL_META = "model.json"
 LOG_COLUMNS = (
     "epoch",
     "lr",
@@ -72,13 +66,6 @@ LOG_COLUMNS = (
     "grad_norm",
     "frames_per_s",
 )
-
-
-def build_mapper(cfg: ModelConfig, seed: int) -> Mapper:
-    """A freshly initialised mapper whose weights depend on `seed` only."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return Mapper(cfg)
 
 
 def mapper_proposals(model: Mapper, batch: dict) -> Proposals | None:
@@ -126,50 +113,6 @@ def collate(frames: list[Any]) -> dict:
     return collate_keyframes(frames)
 
 
-def lr_at(step: int, total_steps: int, cfg: MapperConfig) -> float:
-    """Linear warm-up over `warmup_steps`, then cosine decay to `min_lr_ratio * lr`."""
-    t = cfg.train
-    warm = min(t.warmup_steps, max(total_steps - 1, 0))
-    if step < warm:
-        return t.lr * (step + 1) / warm
-    span = max(total_steps - warm, 1)
-    progress = min((step - warm) / span, 1.0)
-    lo = t.lr * t.min_lr_ratio
-    return lo + (t.lr - lo) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
-def kappa_at(epoch_progress: float, cfg: MapperConfig) -> float:
-    """kappa = 0 for `kappa_warmup_epochs`, then a linear ramp to 1 over `kappa_ramp_epochs`."""
-    t = cfg.train
-    if epoch_progress < t.kappa_warmup_epochs:
-        return 0.0
-    if t.kappa_ramp_epochs <= 0:
-        return 1.0
-    return min(1.0, (epoch_progress - t.kappa_warmup_epochs) / t.kappa_ramp_epochs)
-
-
-def epoch_order(
-    sizes: Sequence[int], weights: Sequence[float] | None, frames: int, seed: int, epoch: int
-) -> torch.Tensor:
-    """Indices into the concatenated datasets for one epoch, (frames,) int64.
-
-    Without weights: a permutation of all frames (truncated or repeated to `frames`). With
-    weights (one per dataset): frames drawn with replacement, dataset d with probability
-    weights[d] / sum(weights), uniformly within it.
-    """
-    g = torch.Generator().manual_seed(
-        int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
-    )
-    total = sum(sizes)
-    if weights is None:
-        reps = -(-frames // total)
-        return torch.cat([torch.randperm(total, generator=g) for _ in range(reps)])[:frames]
-    w = torch.cat(
-        [torch.full((n,), float(wd) / n, dtype=torch.float64) for n, wd in zip(sizes, weights)]
-    )
-    return torch.multinomial(w, frames, replacement=True, generator=g)
-
-
 @dataclass(frozen=True)
 class RunSpec:
     """What a run trains on, fixed at its start and checked on resume."""
@@ -188,17 +131,6 @@ class RunSpec:
             "seed": self.seed,
             "epochs": self.epochs,
         }
-
-
-def parse_device(device: str) -> torch.device:
-    """A torch device from a user string; unknown or unavailable devices are `ConfigError`s."""
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device!r}: CUDA is not available on this machine")
-    return dev
 
 
 def _move(batch: dict, device: torch.device) -> dict:
@@ -481,55 +413,9 @@ def write_final(model: Mapper, spec: RunSpec, out: Path, step: int) -> None:
     atomic_write_json(out / FINAL_META, meta)
 
 
-def load_mapper_run(run: str | Path, device: str = "cpu") -> tuple[Mapper, MapperConfig, dict]:
-    """Load a trained mapper from a run directory (final weights, else the newest checkpoint).
-
-    Returns (model in eval mode, its config, metadata). A missing or corrupted run raises a
-    `SimbenchError` naming the file.
-    """
-    run = Path(run)
-    if not run.is_dir():
-        raise InputFileError(f"run directory not found: {run}")
-    meta_path = run / FINAL_META
-    if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"{meta_path} is corrupted: {exc}") from None
-        weights_path = run / FINAL_WEIGHTS
-        if not weights_path.is_file():
-            raise DataError(f"{weights_path} is missing")
-        raw = weights_path.read_bytes()
-        if sha256_bytes(raw) != meta.get("sha256"):
-            raise DataError(f"{weights_path} is corrupted or truncated (sha256 mismatch)")
-        state = tensors_from_bytes(raw, str(weights_path))
-        config = mapper_config_from_dict(meta["config"])
-    elif list_checkpoints(run / "checkpoints"):
-        ckpt = latest_checkpoint(run / "checkpoints")
-        assert ckpt is not None
-        state = ckpt.model
-        config = mapper_config_from_dict(ckpt.state["run"]["config"])
-        meta = {"step": ckpt.step, "seed": ckpt.state["run"]["seed"], "kappa": 1.0}
-    else:
-        raise InputFileError(f"{run} holds no trained mapper ({FINAL_META} or checkpoints)")
-    model = build_mapper(config.model, 0)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise DataError(
-            f"weights in {run} do not fit its config: {str(exc).splitlines()[0]}"
-        ) from None
-    return model.to(parse_device(device)).eval(), config, meta
-
-
 __all__ = [
     "RunSpec",
-    "build_mapper",
     "clip_gradients",
-    "epoch_order",
-    "kappa_at",
-    "load_mapper_run",
-    "lr_at",
     "mapper_proposals",
     "open_datasets",
     "parameter_groups",

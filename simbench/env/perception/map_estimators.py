@@ -1,7 +1,7 @@
 """Map estimators of the closed-loop env: what the ego believes the map is, with uncertainty.
 
 Each turns one frame's ground-truth patch and corrupted observation into a `MapEstimate`
-(`simbench.models.predictor.data`): per element a class, a confidence score, the N point means
+(`simbench.data.map_estimate`): per element a class, a confidence score, the N point means
 (ego frame, metres), the per-point 2 × 2 marginal covariances and the rows of a low-rank
 factor (the covariance is D + L·Lᵀ with D diagonal, so D = diag(marginal) − rowsum(L²)).
 
@@ -31,14 +31,13 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 
-from simbench.env.config import DEFAULT_MIN_SCORE, ClosedLoopConfig
+from simbench.data.map_estimate import MapEstimate
 from simbench.errors import ConfigError
 from simbench.geometry import rotation
-from simbench.models.predictor.data import MapEstimate
 from simbench.perception.config import NoiseConfig
 from simbench.perception.observation import Observation
 from simbench.registry import Registry
@@ -46,6 +45,19 @@ from simbench.roads.patch import BevRange, MapPatch
 
 if TYPE_CHECKING:  # torch is imported only by the mapper estimator, when it is built
     from simbench.models.mapper.model import Proposals
+
+
+DEFAULT_MIN_SCORE = 0.3  # the mapper estimator's score threshold when min_score is not set
+
+
+class EstimatorSettings(Protocol):
+    """What `MapEstimator.create` is given of the env's config (a `ClosedLoopConfig`, which
+    validates the names against `MAP_ESTIMATORS` and so sits above this module)."""
+
+    @property
+    def mapper_run(self) -> str | None: ...
+    @property
+    def min_score(self) -> float | None: ...
 
 
 class MapEstimator(ABC):
@@ -59,7 +71,7 @@ class MapEstimator(ABC):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         """Build from the env's config and scenario (what `ClosedLoopEnv` calls)."""
         return cls()
@@ -189,7 +201,7 @@ class ObservationMap(MapEstimator):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         white = noise.white.sigma**2 if noise.white.enabled else 0.0
         return cls(white)
@@ -222,7 +234,7 @@ class MapperMap(MapEstimator):
     def __init__(self, run: str | Path, bev: BevRange, num_points: int, min_score: float) -> None:
         import torch
 
-        from simbench.train.mapper import load_mapper_run
+        from simbench.models.mapper.run import load_mapper_run
 
         self._torch = torch
         self.model, config, meta = load_mapper_run(run)
@@ -241,7 +253,7 @@ class MapperMap(MapEstimator):
 
     @classmethod
     def create(
-        cls, config: ClosedLoopConfig, noise: NoiseConfig, bev: BevRange, num_points: int
+        cls, config: EstimatorSettings, noise: NoiseConfig, bev: BevRange, num_points: int
     ) -> MapEstimator:
         if not config.mapper_run:
             raise ConfigError("map_estimator = 'mapper' needs mapper_run")
@@ -360,7 +372,9 @@ def carry_map(est: MapEstimate, seen_at: np.ndarray, pose: np.ndarray) -> MapEst
 
 
 __all__ = [
+    "DEFAULT_MIN_SCORE",
     "MAP_ESTIMATORS",
+    "EstimatorSettings",
     "MapEstimator",
     "MapperMap",
     "ObservationMap",
