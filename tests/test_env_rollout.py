@@ -12,7 +12,6 @@ from simbench.cli import main
 from simbench.env.rollouts.rollout import (
     REPORTED,
     RolloutSpec,
-    bootstrap_ci,
     episode_seeds,
     format_table,
     jsonable,
@@ -21,6 +20,7 @@ from simbench.env.rollouts.rollout import (
     variant_config,
 )
 from simbench.errors import ConfigError
+from simbench.metrics.intervals import bootstrap_ci, wilson_interval
 
 TINY = {
     "road_source": "procedural",
@@ -55,7 +55,7 @@ def test_bootstrap_and_paired_summary():
     spec = RolloutSpec(variants=(("observation-iid", {}), ("observation-lrpd", {})), episodes=40)
     results = []
     for e in range(40):
-        base = {m: 0.5 for m in REPORTED}
+        base = {**{m: 0.5 for m in REPORTED}, "collision": 0.0}
         results.append({"variant": "observation-iid", "episode": e, "reason": "time_limit", **base})
         better = {**base, "score": 0.5 + 0.1 + 0.01 * (e % 3), "collision": float(e % 10 == 0)}
         results.append(
@@ -74,6 +74,12 @@ def test_bootstrap_and_paired_summary():
     assert 0.1 <= diff["ci95"][0] <= diff["mean"] <= diff["ci95"][1] <= 0.12
     col = summary["variants"]["observation-lrpd"]["metrics"]["collision"]
     assert col["mean"] == pytest.approx(0.1) and col["n"] == 40
+    assert col["ci95"] == pytest.approx(list(wilson_interval(4, 40)))
+    # no collision in 40 episodes: an interval up to ≈ 9 %, not [0, 0]
+    zero = summary["variants"]["observation-iid"]["metrics"]["collision"]
+    assert zero["ci95"][0] == 0.0 and 0.08 < zero["ci95"][1] < 0.1
+    d_col = summary["variants"]["observation-lrpd"]["paired_minus_observation-iid"]["collision"]
+    assert d_col["ci95"][0] < 0.0 < 0.1 < d_col["ci95"][1]  # 4 discordant of 40 pairs
     assert "observation-lrpd" in format_table(summary)
 
 

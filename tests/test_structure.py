@@ -37,8 +37,13 @@ def test_paired_difference_a_constant_shift_is_exact() -> None:
     assert d["ci95"][0] == pytest.approx(0.1) and d["ci95"][1] == pytest.approx(0.1)
     # every pair differs by the same: no spread to size an n by
     assert d["n_for_half_width"] is None
+    # no collision in either variant: a rate interval keeps its width at 0 events (Newcombe),
+    # and the n still exists, from the upper Wilson bound of the discordance rate
     tie = paired(rows, "iid", "none", np.random.default_rng(0), 0.03)["collision"]
-    assert tie["mean"] == 0.0 and tie["n_for_half_width"] is None
+    assert tie["mean"] == 0.0 and tie["ci95"][0] < 0.0 < tie["ci95"][1]
+    assert tie["table"] == [0, 0, 0, 12] and tie["n_for_half_width"] > 12
+    zero = rates(rows, "iid", np.random.default_rng(0))["collision"]
+    assert zero["ci95"][0] == 0.0 and zero["ci95"][1] > 0.2  # 0 of 12: up to ≈ 24 %
 
 
 def test_paired_n_needed_follows_the_normal_formula_and_the_ci_covers() -> None:
@@ -112,6 +117,10 @@ def test_pooled_is_the_stratified_mean_with_the_within_cell_spread() -> None:
     se = math.sqrt(d[0]["sd"] ** 2 / 50 + d[1]["sd"] ** 2 / 50) / 2
     assert p["ci95"][1] - p["ci95"][0] == pytest.approx(2 * 1.96 * se)
     assert pooled(cells)["iid-none"]["score"]["mean"] == 0.0
+    # rates pool their 2 × 2 tables: 0 collisions in 100 pairs still has a two-sided interval
+    col = pooled(cells)["lrpd-iid"]["collision"]
+    assert col["mean"] == 0.0 and col["n"] == 100 and col["ci95"][0] < 0.0 < col["ci95"][1]
+    assert col["ci95"][1] < 0.05
 
 
 @pytest.mark.parametrize(

@@ -12,9 +12,10 @@ built-in planner drives.
 The episodes are run by `simbench.env.rollouts.rollout` (paired: episode i of every variant has the
 same road, traffic, noise and planner seeds; spawned workers, one thread each, so the result
 does not depend on their number). Per variant: collision and off-road rates, the composite
-score, each with its 95 % bootstrap interval, the episode count, and the paired differences
-against ``iid-laplace``. The sweep repeats this per length scale ℓ of the along-line noise for
-the iid and LRPD variants (one seed for every ℓ: only the noise changes).
+score, each with its 95 % interval (Wilson for the rates, which holds at 0 events, the
+bootstrap for the score; `simbench.metrics.intervals`), the episode count, and the paired
+differences against ``iid-laplace``. The sweep repeats this per length scale ℓ of the
+along-line noise for the iid and LRPD variants (one seed for every ℓ: only the noise changes).
 """
 
 from __future__ import annotations

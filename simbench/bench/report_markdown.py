@@ -115,9 +115,10 @@ def markdown(
         "",
         f"{report['closed_loop']['gt']['episodes']} episode(s) of {preset.episode_s:g} s per "
         "variant: SUMO traffic, the built-in planner, every variant on the same episodes "
-        f"(paired; rollout seed {loop['seed']}). Means with 95 % percentile-bootstrap "
-        "intervals over episodes; the composite score is nuPlan-like, in [0, 1]. The last "
-        "columns are the paired differences against iid-laplace.",
+        f"(paired; rollout seed {loop['seed']}). Means with 95 % intervals over episodes "
+        "(Wilson for rates, Newcombe's paired score interval for their differences, the "
+        "percentile bootstrap for the score); the composite score is nuPlan-like, in [0, 1]. "
+        "The last columns are the paired differences against iid-laplace.",
     ]
     if observation:
         lines += [
@@ -154,7 +155,7 @@ def markdown(
         f"Mappers and predictors as above (trained at the scenario's ℓ), evaluated on "
         f"{preset.sweep_scenes} scene(s) per ℓ with the same roads and traffic; closed loop "
         f"{preset.sweep_episodes} episode(s) per ℓ and variant (n below), rates with their "
-        "95 % bootstrap intervals and the paired Δscore LRPD − iid. ℓ = 0 m is iid noise.",
+        "95 % intervals (Wilson) and the paired Δscore LRPD − iid. ℓ = 0 m is iid noise.",
     ]
     if preset.sweep_episodes < MIN_RATE_EPISODES:
         lines += [

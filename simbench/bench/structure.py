@@ -13,9 +13,10 @@ env's map is the corruptor's observation, the same means in every variant, with
 on the same episodes (road, traffic, noise and planner seeds, `simbench.env.rollouts.rollout`), with
 constant-velocity forecasts (which ignore the map: the planner is the only reader of the
 uncertainty) and the built-in planner. Per cell: each variant's collision / off-road rates and
-score with 95 % bootstrap intervals, and the paired differences lrpd − iid, iid − none and
-lrpd − none with their intervals and the n at which the interval's half-width would reach
-`GridSpec.half_width`: n = ⌈(1.96·sd / h)²⌉ from the per-episode differences' sd.
+score with 95 % intervals, and the paired differences lrpd − iid, iid − none and lrpd − none
+with their intervals and the n at which the interval's half-width would reach
+`GridSpec.half_width` (`simbench.metrics.intervals`: Wilson / Newcombe score intervals for the
+rates, which hold at 0 events, the bootstrap for the score).
 
 Used by the bench (stage ``eval/structure``, sized per preset) and by
 ``benchmarks/structure_grid.py`` (any size).
@@ -32,6 +33,13 @@ import numpy as np
 
 from simbench.config import check_range
 from simbench.errors import ConfigError
+from simbench.metrics.intervals import (
+    is_rate,
+    mean_interval,
+    n_for_half_width,
+    newcombe_paired_interval,
+    paired_interval,
+)
 
 VARIANTS = {"lrpd": "observation-lrpd", "iid": "observation-iid", "none": "observation-det"}
 CONTRASTS = (("lrpd", "iid"), ("iid", "none"), ("lrpd", "none"))
@@ -99,10 +107,10 @@ def cell_noise(scenario: str, length_scale: float, amplitude: float) -> dict[str
 
 
 def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -> dict[str, Any]:
-    """Paired a − b per metric over the episodes where both ran: mean, 95 % CI, n, sd and the
-    n for a CI half-width of `half_width` (None when every pair tied: no spread to go by)."""
-    from simbench.env.rollouts.rollout import bootstrap_ci
-
+    """Paired a − b per metric over the episodes where both ran: mean, 95 % CI (Newcombe's
+    paired score interval for rates, the bootstrap for scores), n, sd, the n for a CI
+    half-width of `half_width` (`simbench.metrics.intervals.n_for_half_width`) and, for rates,
+    the 2 × 2 table [both, only a, only b, neither] that `pooled` combines."""
     by = {
         v: {r["episode"]: r for r in rows if r["variant"] == v and "failed" not in r}
         for v in (a, b)
@@ -110,46 +118,47 @@ def paired(rows: list[dict[str, Any]], a: str, b: str, rng, half_width: float) -
     eps = sorted(set(by[a]) & set(by[b]))
     out = {}
     for m in METRICS:
-        d = np.array(
-            [
-                float(by[a][e][m]) - float(by[b][e][m])
-                for e in eps
-                if by[a][e].get(m) is not None and by[b][e].get(m) is not None
-            ]
-        )
-        lo, hi = bootstrap_ci(d, rng)
-        sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
-        # every pair tied (sd = 0, e.g. no off-road in either variant): no estimate of the
-        # spread, so no n either — 0 of n events still allows a rate up to ≈ 3/n
-        need = int(np.ceil((1.96 * sd / half_width) ** 2)) if np.isfinite(sd) and sd > 0 else None
+        both = [e for e in eps if by[a][e].get(m) is not None and by[b][e].get(m) is not None]
+        x = np.array([float(by[a][e][m]) for e in both])
+        y = np.array([float(by[b][e][m]) for e in both])
+        d = x - y
+        lo, hi = paired_interval(x, y, rng)
         out[m] = {
             "mean": float(d.mean()) if len(d) else float("nan"),
             "ci95": [lo, hi],
             "n": len(d),
-            "sd": sd,
-            "n_for_half_width": need,
+            "sd": float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
+            "n_for_half_width": n_for_half_width(x, y, half_width),
         }
+        if is_rate(x) and is_rate(y):
+            out[m]["table"] = [
+                int(np.sum((x == 1) & (y == 1))),
+                int(np.sum((x == 1) & (y == 0))),
+                int(np.sum((x == 0) & (y == 1))),
+                int(np.sum((x == 0) & (y == 0))),
+            ]
     return out
 
 
 def rates(rows: list[dict[str, Any]], variant: str, rng) -> dict[str, Any]:
-    """Mean and 95 % bootstrap interval of each metric of `variant` over its episodes."""
-    from simbench.env.rollouts.rollout import bootstrap_ci
-
+    """Mean and 95 % interval (Wilson for rates, the bootstrap for scores) of each metric of
+    `variant` over its episodes."""
     vals = [r for r in rows if r["variant"] == variant and "failed" not in r]
     out = {}
     for m in METRICS:
         x = np.array([float(r[m]) for r in vals if r.get(m) is not None])
-        lo, hi = bootstrap_ci(x, rng)
+        lo, hi = mean_interval(x, rng)
         mean = float(x.mean()) if len(x) else float("nan")
         out[m] = {"mean": mean, "ci95": [lo, hi], "n": len(x)}
     return out
 
 
 def pooled(cells: list[dict[str, Any]]) -> dict[str, Any]:
-    """Every contrast and metric pooled over `cells` as strata: the equal-weight mean of the
-    cells' paired mean differences, with a normal 95 % interval from the within-cell spreads
-    (SE = √Σ sdᵢ²/nᵢ / k). More power than any one cell; it answers "on average over this
+    """Every contrast and metric pooled over `cells` as strata. Scores: the equal-weight mean
+    of the cells' paired mean differences, with a normal 95 % interval from the within-cell
+    spreads (SE = √Σ sdᵢ²/nᵢ / k). Rates: the cells' 2 × 2 tables summed and Newcombe's paired
+    interval on all pairs (the same mean when every cell has the same n), which keeps its width
+    where no pair disagreed. More power than any one cell; it answers "on average over this
     grid", not "in this cell"."""
     out: dict[str, Any] = {}
     for a, b in CONTRASTS:
@@ -159,14 +168,18 @@ def pooled(cells: list[dict[str, Any]]) -> dict[str, Any]:
             stats = [c["paired"][key][m] for c in cells if c["paired"][key][m]["n"] > 1]
             if not stats:
                 continue
-            mean = float(np.mean([d["mean"] for d in stats]))
-            se = float(np.sqrt(sum(d["sd"] ** 2 / d["n"] for d in stats))) / len(stats)
-            out[key][m] = {
-                "mean": mean,
-                "ci95": [mean - 1.96 * se, mean + 1.96 * se],
-                "cells": len(stats),
-                "n": int(sum(d["n"] for d in stats)),
-            }
+            n = int(sum(d["n"] for d in stats))
+            if all("table" in d for d in stats):
+                both, only_a, only_b, neither = np.sum([d["table"] for d in stats], axis=0)
+                x = np.r_[np.ones(both + only_a), np.zeros(only_b + neither)]
+                y = np.r_[np.ones(both), np.zeros(only_a), np.ones(only_b), np.zeros(neither)]
+                mean = float((only_a - only_b) / n)
+                ci = list(newcombe_paired_interval(x, y))
+            else:
+                mean = float(np.mean([d["mean"] for d in stats]))
+                se = float(np.sqrt(sum(d["sd"] ** 2 / d["n"] for d in stats))) / len(stats)
+                ci = [mean - 1.96 * se, mean + 1.96 * se]
+            out[key][m] = {"mean": mean, "ci95": ci, "cells": len(stats), "n": n}
     return out
 
 

@@ -11,14 +11,16 @@ executor (inline for one local worker, else spawned processes or Ray tasks, one 
 with one BLAS/torch thread, so every episode's result is the same for any number of workers
 and either executor.
 
-Summaries: per variant and metric the mean and a 95 % percentile-bootstrap interval over
-episodes (2000 resamples, seeded by the root seed), and the paired differences against the
-baseline variant (``observation-iid`` when present, else the first) with their own bootstrap
-intervals over the per-episode differences. An episode whose simulator failed
-(`SimulatorError`) in any variant is recorded with the error and left out of every variant,
-so the comparison stays paired; ``failed_episodes`` lists them. The env of a failed episode
-is dropped and the next episode gets a fresh one. When every episode failed there is nothing
-to summarise: `check_not_all_failed` raises (``simbench rollout`` exits 2 with one line).
+Summaries: per variant and metric the mean and a 95 % interval over episodes, and the paired
+differences against the baseline variant (``observation-iid`` when present, else the first)
+with their own intervals (`simbench.metrics.intervals`: Wilson and Newcombe's paired score
+interval for rates — per-episode 0/1 outcomes such as collision — which hold at 0 events; the
+percentile bootstrap, 2000 resamples seeded by the root seed, for continuous scores). An
+episode whose simulator failed (`SimulatorError`) in any variant is recorded with the error
+and left out of every variant, so the comparison stays paired; ``failed_episodes`` lists them.
+The env of a failed episode is dropped and the next episode gets a fresh one. When every
+episode failed there is nothing to summarise: `check_not_all_failed` raises (``simbench
+rollout`` exits 2 with one line).
 """
 
 from __future__ import annotations
@@ -36,9 +38,9 @@ from simbench.env.backends.base import SimulatorError
 from simbench.env.rollouts.journal import RolloutJournal
 from simbench.errors import ConfigError, SimbenchError
 from simbench.executors import make_executor
+from simbench.metrics.intervals import mean_interval, paired_interval
 from simbench.planning import DEFAULT_PLANNER, PLANNERS
 
-BOOTSTRAP_RESAMPLES = 2000
 REPORTED = (
     "score",
     "collision",
@@ -243,20 +245,6 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-# --- statistics -------------------------------------------------------------------------------
-def bootstrap_ci(
-    values: np.ndarray, rng: np.random.Generator, resamples: int = BOOTSTRAP_RESAMPLES
-) -> tuple[float, float]:
-    """95 % percentile-bootstrap interval of the mean of `values` (n,); (nan, nan) if empty."""
-    values = np.asarray(values, np.float64)
-    if len(values) == 0:
-        return float("nan"), float("nan")
-    idx = rng.integers(0, len(values), (resamples, len(values)))
-    means = values[idx].mean(1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
-
-
 def _num(value: float | None) -> float:
     return float("nan") if value is None else float(value)
 
@@ -281,7 +269,7 @@ def summarize(
         for m in REPORTED:
             vals = np.array([_num(rows[e].get(m)) for e in sorted(rows)], np.float64)
             vals = vals[np.isfinite(vals)]
-            lo, hi = bootstrap_ci(vals, rng)
+            lo, hi = mean_interval(vals, rng)
             mean = float(vals.mean()) if len(vals) else float("nan")
             metrics[m] = {"mean": mean, "ci95": [lo, hi], "n": len(vals)}
         paired = {}
@@ -291,9 +279,12 @@ def summarize(
                 eps = sorted(set(rows) & set(base))
                 # None or absent (a metric without data in that episode, or one an older
                 # journal did not record) drops the pair, as NaN does
-                d = np.array([_num(rows[e].get(m)) - _num(base[e].get(m)) for e in eps], np.float64)
-                d = d[np.isfinite(d)]
-                lo, hi = bootstrap_ci(d, rng)
+                x = np.array([_num(rows[e].get(m)) for e in eps], np.float64)
+                y = np.array([_num(base[e].get(m)) for e in eps], np.float64)
+                keep = np.isfinite(x) & np.isfinite(y)
+                x, y = x[keep], y[keep]
+                d = x - y
+                lo, hi = paired_interval(x, y, rng)
                 paired[m] = {
                     "mean": float(d.mean()) if len(d) else float("nan"),
                     "ci95": [lo, hi],
@@ -339,7 +330,6 @@ __all__ = [
     "OBSERVATION_VARIANTS",
     "REPORTED",
     "RolloutSpec",
-    "bootstrap_ci",
     "check_not_all_failed",
     "episode_seeds",
     "forecaster_config",
