@@ -41,7 +41,7 @@ from shapely.geometry import LineString
 
 from simbench.errors import ConfigError, DataError
 from simbench.geometry import ego_to_world
-from simbench.perception.config import NUM_CLASSES, NoiseConfig
+from simbench.perception.config import NUM_CLASSES, AlongLineNoise, NoiseConfig
 from simbench.perception.field import AlongLineField
 from simbench.perception.observation import Observation
 from simbench.perception.visibility import check_boxes, occluded, occluders
@@ -197,7 +197,7 @@ class Corruptor:
         noise = np.zeros((m, n, 2))
         if cfg.along_line.enabled and m:
             z, corr = self._field.sample(s, period, rng, keys)
-            amp = self._amplitudes(gt, closed)  # (M, N, 2, 2)
+            amp = along_line_amplitudes(cfg.along_line, gt, closed)  # (M, N, 2, 2)
             noise += amp[..., 0] * z[..., :1] + amp[..., 1] * z[..., 1:]
             # Σ_GP[(i,a),(j,b)] = K_ij (A_i A_jᵀ)_ab: the Gram matrix of the flattened columns
             # times K expanded to 2 × 2 blocks (a contiguous product, not a 5-D broadcast).
@@ -217,31 +217,6 @@ class Corruptor:
             noise += (jac @ r).reshape(m, n, 2)
             cov += jac @ self._rigid_cov @ np.swapaxes(jac, 1, 2)
         return cov, jac, noise
-
-    def _amplitudes(self, gt: np.ndarray, closed: np.ndarray) -> np.ndarray:
-        """A_i = [t_i n_i]·diag(σ_t(d_i), σ_n(d_i)) per point: (M, N, 2, 2), columns
-        (tangent, normal)."""
-        al = self.config.along_line
-        d = np.empty_like(gt)  # central differences, one-sided at the ends
-        d[:, 1:-1] = gt[:, 2:] - gt[:, :-2]
-        d[:, 0] = gt[:, 1] - gt[:, 0]
-        d[:, -1] = gt[:, -1] - gt[:, -2]
-        if closed.any():  # on a ring the ends are one point: difference across it
-            d[closed, 0] = gt[closed, 1] - gt[closed, -2]
-            d[closed, -1] = d[closed, 0]
-        norm = np.sqrt((d * d).sum(-1))
-        flat = norm < 1e-9  # a degenerate (zero-length) line: any unit frame will do
-        tx = np.where(flat, 1.0, d[..., 0] / np.maximum(norm, 1e-12))
-        ty = np.where(flat, 0.0, d[..., 1] / np.maximum(norm, 1e-12))
-        dist = np.sqrt((gt * gt).sum(-1))
-        sig_t = al.sigma_tangent0 + al.sigma_tangent1 * dist
-        sig_n = al.sigma_normal0 + al.sigma_normal1 * dist
-        amp = np.empty((*gt.shape[:2], 2, 2))
-        amp[..., 0, 0] = tx * sig_t
-        amp[..., 1, 0] = ty * sig_t
-        amp[..., 0, 1] = -ty * sig_n  # the left normal (−t_y, t_x)
-        amp[..., 1, 1] = tx * sig_n
-        return amp
 
     def _arclength(self, patch: MapPatch) -> tuple[np.ndarray, np.ndarray]:
         """Arclength of every patch point (K, N) and ring period (K,) (inf for open lines)."""
@@ -317,6 +292,32 @@ class Corruptor:
         cdf = np.cumsum(self._confusion[classes], axis=1)
         u = rng.random(len(classes))
         return np.minimum((u[:, None] >= cdf).sum(1), NUM_CLASSES - 1).astype(np.int64)
+
+
+def along_line_amplitudes(al: AlongLineNoise, gt: np.ndarray, closed: np.ndarray) -> np.ndarray:
+    """A_i = [t_i n_i]·diag(σ_t(d_i), σ_n(d_i)) per point of lines `gt` (M, N, 2) (ego frame,
+    metres; `closed` (M,) bool): (M, N, 2, 2), columns (tangent, normal), metres. The along-line
+    noise of point i is A_i f_i with f the unit latent field (tangent, normal)."""
+    d = np.empty_like(gt)  # central differences, one-sided at the ends
+    d[:, 1:-1] = gt[:, 2:] - gt[:, :-2]
+    d[:, 0] = gt[:, 1] - gt[:, 0]
+    d[:, -1] = gt[:, -1] - gt[:, -2]
+    if closed.any():  # on a ring the ends are one point: difference across it
+        d[closed, 0] = gt[closed, 1] - gt[closed, -2]
+        d[closed, -1] = d[closed, 0]
+    norm = np.sqrt((d * d).sum(-1))
+    flat = norm < 1e-9  # a degenerate (zero-length) line: any unit frame will do
+    tx = np.where(flat, 1.0, d[..., 0] / np.maximum(norm, 1e-12))
+    ty = np.where(flat, 0.0, d[..., 1] / np.maximum(norm, 1e-12))
+    dist = np.sqrt((gt * gt).sum(-1))
+    sig_t = al.sigma_tangent0 + al.sigma_tangent1 * dist
+    sig_n = al.sigma_normal0 + al.sigma_normal1 * dist
+    amp = np.empty((*gt.shape[:2], 2, 2))
+    amp[..., 0, 0] = tx * sig_t
+    amp[..., 1, 0] = ty * sig_t
+    amp[..., 0, 1] = -ty * sig_n  # the left normal (−t_y, t_x)
+    amp[..., 1, 1] = tx * sig_n
+    return amp
 
 
 def _keys(patch: MapPatch) -> list[tuple[int, int]]:
