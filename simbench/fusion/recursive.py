@@ -7,10 +7,13 @@
 2. associates them with the frame's elements (`simbench.fusion.associate.associate`: same class,
    directed mean distance <= `gate`, one-to-one); unmatched tracks are dropped (their element
    left the patch or was missed), unmatched elements start new tracks;
-3. fuses: where the carried points coincide with the new ones (a static ego, an element wholly
-   inside the patch) with the block-low-rank product (`fuse`, O(N·R²)); otherwise the carried
-   posterior becomes a linear observation of the new points (interpolation onto them, dense,
-   `simbench.fusion.carry.as_observation` + `observe_linear`);
+3. fuses: where the carried points project onto the new element within `align_tol` point
+   spacings of the same indices (a static ego, an element wholly inside the patch: the same
+   samples of the world line, up to the estimates' noise along the line) with the
+   block-low-rank product (`fuse`, O(N·R²)); otherwise the carried posterior becomes a linear
+   observation of the new points (interpolation onto them, dense,
+   `simbench.fusion.carry.as_observation` + `observe_linear`), its points on segments whose
+   `sagitta_bound` exceeds `interp_tol` left out;
 4. returns the posteriors of the frame's elements, with the temporal assumption applied.
 
 Temporal assumption (`FusionConfig.temporal`): "independent" fuses frames as independent
@@ -30,24 +33,26 @@ import numpy as np
 
 from simbench.config import check_choice, check_range
 from simbench.fusion.associate import DEFAULT_GATE, align_order, associate
-from simbench.fusion.carry import as_observation, carry, project_points
+from simbench.fusion.carry import as_observation, carry, project_points, sagitta_bound
 from simbench.fusion.laws import BlockLowRank, Dense, Gaussian, pad_rank, scale, take, to_dense
 from simbench.fusion.product import fuse, observe_linear
 from simbench.fusion.temporal import ess_factor
-
-_ALIGNED = 1e-6  # fractional index: carried points this close to the new ones coincide
 
 
 @dataclass(frozen=True)
 class FusionConfig:
     """gate: association gate, m; temporal: "independent" or "ess"; rho: AR(1) coefficient per
     frame assumed by "ess"; max_rank: truncate block-low-rank posteriors above this rank (None:
-    exact)."""
+    exact); align_tol: point spacings within which carried points count as the same samples;
+    interp_tol: m, the largest `sagitta_bound` of a segment that old points may be
+    interpolated on (measured on the current estimate, so above its noise's bends)."""
 
     gate: float = DEFAULT_GATE
     temporal: str = "ess"
     rho: float = 0.8
     max_rank: int | None = None
+    align_tol: float = 0.05
+    interp_tol: float = 0.05
 
     def __post_init__(self) -> None:
         check_range("fusion.gate", self.gate, 0.0, 100.0, lo_open=True)
@@ -55,6 +60,8 @@ class FusionConfig:
         check_range("fusion.rho", self.rho, 0.0, 1.0, hi_open=True)
         if self.max_rank is not None:
             check_range("fusion.max_rank", self.max_rank, 0, 10_000)
+        check_range("fusion.align_tol", self.align_tol, 0.0, 0.5)
+        check_range("fusion.interp_tol", self.interp_tol, 0.0, 10.0)
 
 
 class MapFusion:
@@ -108,8 +115,12 @@ class MapFusion:
         """Posteriors of matched pairs (M elements each): block-low-rank where aligned."""
         m, d = new.mean.shape
         n = d // 2
-        t, _, inside = project_points(old.mean.reshape(m, n, 2), new.mean.reshape(m, n, 2))
-        aligned = np.abs(t - np.arange(n)).max(1) < _ALIGNED
+        lines = new.mean.reshape(m, n, 2)
+        t, _, inside = project_points(old.mean.reshape(m, n, 2), lines)
+        aligned = np.abs(t - np.arange(n)).max(1) <= self.config.align_tol
+        seg = np.clip(np.floor(t).astype(np.int64), 0, n - 2)
+        smooth = np.take_along_axis(sagitta_bound(lines), seg, 1) <= self.config.interp_tol
+        inside &= smooth | (np.abs(t - np.rint(t)) < 1e-6)
         out: list[tuple[np.ndarray, Gaussian]] = []
         if aligned.any():
             idx = np.flatnonzero(aligned)
