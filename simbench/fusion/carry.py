@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from simbench.errors import ConfigError
+from simbench.fusion.batched import rotate_law
 from simbench.fusion.laws import BlockLowRank, Dense, Gaussian, covariance
 from simbench.geometry import rotation
 
@@ -48,9 +49,9 @@ def carry(law: Gaussian, seen_at: np.ndarray, pose: np.ndarray) -> Gaussian:
         cov = law.cov.reshape(e, n, 2, n, 2)
         cov = np.einsum("ba,enbmc,cd->enamd", m, cov, m).reshape(e, d, d)
         return Dense(mean, cov, validate=False)
-    block = np.swapaxes(m, 0, 1) @ law.block @ m
-    rows = law.factor.reshape(e, n, 2, -1)
-    factor = np.einsum("ba,enbr->enar", m, rows).reshape(e, d, -1)
+    block, factor = rotate_law(
+        np.ascontiguousarray(law.block), np.ascontiguousarray(law.factor), np.ascontiguousarray(m)
+    )
     return BlockLowRank(mean, block, factor, validate=False)
 
 

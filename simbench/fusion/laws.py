@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from simbench.errors import ConfigError
+from simbench.fusion.batched import block_apply
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -145,16 +146,6 @@ def inv2(b: np.ndarray) -> np.ndarray:
     out[..., 0, 1] = -b[..., 0, 1] / det
     out[..., 1, 0] = -b[..., 1, 0] / det
     return out
-
-
-def block_apply(block: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """blkdiag(block) @ v for block (E, N, 2, 2) and v (E, 2N) or (E, 2N, R)."""
-    e, n = block.shape[:2]
-    if v.ndim == 2:
-        out = np.einsum("enab,enb->ena", block, v.reshape(e, n, 2))
-        return out.reshape(e, 2 * n)
-    r = v.shape[2]
-    return np.matmul(block, v.reshape(e, n, 2, r)).reshape(e, 2 * n, r)
 
 
 def block_dense(block: np.ndarray) -> np.ndarray:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from simbench.errors import ConfigError
+from simbench.fusion.batched import blr_product
 from simbench.fusion.laws import (
     BlockLowRank,
     Dense,
@@ -110,39 +111,30 @@ def observe_points(law: Gaussian, info: PointInfo) -> Gaussian:
 
 
 def _fuse_blocks(laws: list[BlockLowRank], info: PointInfo | None) -> BlockLowRank:
-    qs = [inv2(_check_blocks(law.block)) for law in laws]
-    hs = [block_apply(q, law.mean) for q, law in zip(qs, laws)]
-    q_sum = np.sum(qs, axis=0)
-    h = np.sum(hs, axis=0)
-    if info is not None:
-        q_sum = q_sum + info.precision
-        h = h + info.vector.reshape(h.shape)
-    if (det2(q_sum) <= 0).any() or (q_sum[..., 0, 0] <= 0).any():
+    """The block-low-rank product (module docstring), one compiled pass per element."""
+    e, d = laws[0].mean.shape
+    n = d // 2
+    if info is None:
+        prec, vec = np.zeros((0, n, 2, 2)), np.zeros((0, d))
+    else:
+        prec, vec = info.precision, info.vector.reshape(e, d)
+    mean, block, factor, ok = blr_product(
+        np.stack([law.block for law in laws]),
+        np.stack([law.mean for law in laws]),
+        _c(np.concatenate([law.factor for law in laws], axis=2)),
+        np.concatenate([np.full(law.rank, k, np.int64) for k, law in enumerate(laws)]),
+        _c(prec),
+        _c(vec),
+    )
+    if not ok.all():
+        for law in laws:
+            _check_blocks(law.block)  # names a singular input block
         raise ConfigError("fuse: some point gets no information (its precision is singular)")
-    cov_blocks = inv2(q_sum)
-    e, d = h.shape
-    with_factor = [(q, hh, law) for q, hh, law in zip(qs, hs, laws) if law.rank]
-    if not with_factor:
-        mean = block_apply(cov_blocks, h)
-        return BlockLowRank(mean, _sym(cov_blocks), np.zeros((e, d, 0)), validate=False)
-    g = np.concatenate([block_apply(q, law.factor) for q, _, law in with_factor], axis=2)
-    hz = np.concatenate([np.einsum("edr,ed->er", law.factor, hh) for _, hh, law in with_factor], 1)
-    r_tot = g.shape[2]
-    dz = np.zeros((e, r_tot, r_tot))
-    lo = 0
-    for _, _, law in with_factor:
-        hi = lo + law.rank
-        dz[:, lo:hi, lo:hi] = np.swapaxes(law.factor, 1, 2) @ g[:, :, lo:hi]
-        lo = hi
-    dz[:, np.arange(r_tot), np.arange(r_tot)] += 1.0
-    p = block_apply(cov_blocks, g)  # Q⁻¹ G
-    cz = dz - np.swapaxes(g, 1, 2) @ p
-    cz = 0.5 * (cz + np.swapaxes(cz, 1, 2))
-    chol = np.linalg.cholesky(cz)
-    z = np.linalg.solve(cz, (hz - np.einsum("edr,ed->er", p, h))[..., None])[..., 0]
-    mean = block_apply(cov_blocks, h) - np.einsum("edr,er->ed", p, z)
-    factor = np.swapaxes(np.linalg.solve(chol, np.swapaxes(p, 1, 2)), 1, 2)
-    return BlockLowRank(mean, _sym(cov_blocks), factor, validate=False)
+    return BlockLowRank(mean, block, factor, validate=False)
+
+
+def _c(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def _fuse_dense(laws: list[Dense], info: PointInfo | None) -> Dense:
