@@ -22,7 +22,7 @@ from scipy.optimize import linear_sum_assignment
 from simbench.metrics.polyline_match import resample_many
 from simbench.roads.patch import equivalent_orderings
 
-EVAL_POINTS = 50
+EVAL_POINTS = 30  # point-to-segment distances: exact whatever the count; 2 m apart on 60 m
 DEFAULT_GATE = 1.0  # metres; neighbouring lane lines are >= 3 m apart
 
 

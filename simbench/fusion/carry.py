@@ -46,9 +46,8 @@ def carry(law: Gaussian, seen_at: np.ndarray, pose: np.ndarray) -> Gaussian:
     n = d // 2
     mean = (law.mean.reshape(e, n, 2) @ m + t).reshape(e, d)
     if isinstance(law, Dense):
-        cov = law.cov.reshape(e, n, 2, n, 2)
-        cov = np.einsum("ba,enbmc,cd->enamd", m, cov, m).reshape(e, d, d)
-        return Dense(mean, cov, validate=False)
+        big = np.kron(np.eye(n), m)  # p ↦ p·M on every point, as a (2N, 2N) map of row vectors
+        return Dense(mean, big.T @ law.cov @ big, validate=False)
     block, factor = rotate_law(
         np.ascontiguousarray(law.block), np.ascontiguousarray(law.factor), np.ascontiguousarray(m)
     )

@@ -185,8 +185,9 @@ class _SceneEval:
                 cell = cells.setdefault((name, f, variant), {})
                 cell[cluster] = cell.get(cluster, 0.0) + stats.sum(0)
 
+            posts = self.fused(spec, t, est)
             for f in self.cfg.frames:
-                post = self.fused(spec, t, est, f)
+                post = posts[f]
                 add(f, "none", element_stats(post, gt, every, far))
                 cond = to_dense(condition_points(post, known, gt))
                 add(f, "cond", element_stats(cond, gt, ~known, far))
@@ -214,27 +215,34 @@ class _SceneEval:
         add(1, "others", element_stats(base, gt[other], every, far[other]))
         add(1, "others_scene", element_stats(take(post, other), gt[other], every, far[other]))
 
-    def fused(self, spec: LawSpec, t: int, est: Estimates, frames: int) -> Dense:
-        """Posteriors (E) of keyframe t's estimates fused over `frames` frames."""
-        if frames == 1:
-            return to_dense(est.law)
-        systems = [
-            self._system(spec, t, int(k), i, est, frames) for i, k in enumerate(est.gt_index)
+    def fused(self, spec: LawSpec, t: int, est: Estimates) -> dict[int, Dense]:
+        """Posteriors (E) of keyframe t's estimates fused over each F of the config."""
+        out = {f: to_dense(est.law) for f in self.cfg.frames if f == 1}
+        many = [f for f in self.cfg.frames if f > 1]
+        if not many:
+            return out
+        elements = [
+            self._parts(spec, t, int(k), i, est, max(many)) for i, k in enumerate(est.gt_index)
         ]
-        m = max(len(y) for _, y, _ in systems)
-        e, d = len(systems), est.law.dim
-        h, y, cov = np.zeros((e, m, d)), np.zeros((e, m)), np.zeros((e, m, m))
-        cov[:, np.arange(m), np.arange(m)] = 1.0
-        for i, (hi, yi, ci) in enumerate(systems):
-            k = len(yi)
-            h[i, :k], y[i, :k], cov[i, :k, :k] = hi, yi, ci
-        return stacked_posterior(h, y, cov)
+        for f in many:
+            systems = [self._system(spec, t, parts, f) for parts in elements]
+            m = max(len(y) for _, y, _ in systems)
+            e, d = len(systems), est.law.dim
+            h, y, cov = np.zeros((e, m, d)), np.zeros((e, m)), np.zeros((e, m, m))
+            cov[:, np.arange(m), np.arange(m)] = 1.0
+            for i, (hi, yi, ci) in enumerate(systems):
+                k = len(yi)
+                h[i, :k], y[i, :k], cov[i, :k, :k] = hi, yi, ci
+            out[f] = stacked_posterior(h, y, cov)
+        return out
 
-    def _system(self, spec, t, piece, row, est, frames):
-        """(H, y, cov) of one element: its estimates of the last `frames` frames, stacked."""
+    def _parts(self, spec, t, piece, row, est, frames):
+        """One element's estimates over the last `frames` keyframes, as rows of the stacked
+        system: (parts, joint) with parts (keyframe, chain position, coordinates used,
+        H rows, y, own covariance) and, for "exact", the joint noise covariance over the chain."""
         sc = self.scene
         chain = [(t, piece)]
-        while len(chain) < frames and chain[-1][1] >= 0 and chain[-1][0] > 0:
+        while len(chain) < frames and chain[-1][0] > 0:
             j, k = chain[-1]
             prev = int(sc.prev[j][k])
             if prev < 0:
@@ -244,18 +252,16 @@ class _SceneEval:
         pose_t = np.asarray(sc.keyframes[t].ego_pose, np.float64)
         s_t = sc.s[t][piece]
         n = len(s_t)
-        parts, used = [], []
+        parts = []
         for ci, (j, k) in enumerate(chain):
             law = take(est.law, [row]) if j == t else estimate_row(self.est(spec, j), k)
             if law is None:
                 continue
             kf = sc.keyframes[j]
-            carried = carry(law, np.asarray(kf.ego_pose, np.float64), pose_t)
-            closed = bool(kf.gt_closed[k])
             s_j = sc.s[j][k]
             if j == t or np.abs(s_j - s_t).max() < 1e-6:
                 pos, valid = np.arange(n, dtype=np.float64), np.ones(n, bool)
-            elif closed:
+            elif bool(kf.gt_closed[k]):
                 continue
             else:
                 pos = np.interp(s_j, s_t, np.arange(n, dtype=np.float64))
@@ -263,27 +269,36 @@ class _SceneEval:
                 valid &= _smooth_at(pos, self._bound(t, piece), self.cfg.interp_tol)
             if not valid.any():
                 continue
+            carried = carry(law, np.asarray(kf.ego_pose, np.float64), pose_t)
             coord = np.repeat(valid, 2)
             h = interpolation_rows(pos[None], valid[None], n)[0][coord]
-            parts.append((ci, coord, h, carried.mean[0][coord], covariance(carried)[0]))
-            used.append(ci)
-        h = np.concatenate([p[2] for p in parts])
-        y = np.concatenate([p[3] for p in parts])
+            own = covariance(carried)[0][np.ix_(coord, coord)]
+            parts.append((j, ci, coord, h, carried.mean[0][coord], own))
+        joint = None
         if spec.temporal == "exact":
-            first = used[0]
-            geoms = [self._geometry(j, k) for j, k in chain[first:]]
-            joint = ar1_joint_covariance(geoms, self.noise, pose_t)
-            offs = np.concatenate([[0], np.cumsum([2 * len(g.gt) for g in geoms])])
-            sel = np.concatenate([offs[ci - first] + np.flatnonzero(c) for ci, c, *_ in parts])
-            return h, y, joint[np.ix_(sel, sel)]
-        gamma = ess_factor(len(parts), self.rho) if spec.temporal == "ess" else 1.0
-        blocks = [p[4][np.ix_(p[1], p[1])] * gamma for p in parts]
-        cov = np.zeros((len(y), len(y)))
+            geoms = [self._geometry(j, k) for j, k in chain[parts[0][1] :]]
+            joint = (parts[0][1], ar1_joint_covariance(geoms, self.noise, pose_t))
+        return parts, joint
+
+    def _system(self, spec, t, element, frames):
+        """(H, y, cov) of one element's estimates of the last `frames` keyframes, stacked."""
+        parts, joint = element
+        use = [p for p in parts if p[0] > t - frames]
+        h = np.concatenate([p[3] for p in use])
+        y = np.concatenate([p[4] for p in use])
+        if joint is not None:
+            first, cov = joint
+            n2 = len(use[0][2])
+            sel = np.concatenate([(ci - first) * n2 + np.flatnonzero(c) for _, ci, c, *_ in use])
+            return h, y, cov[np.ix_(sel, sel)]
+        gamma = ess_factor(len(use), self.rho) if spec.temporal == "ess" else 1.0
+        out = np.zeros((len(y), len(y)))
         lo = 0
-        for b in blocks:
-            cov[lo : lo + len(b), lo : lo + len(b)] = b
+        for p in use:
+            b = p[5]
+            out[lo : lo + len(b), lo : lo + len(b)] = gamma * b
             lo += len(b)
-        return h, y, cov
+        return h, y, out
 
     def _bound(self, t: int, piece: int) -> np.ndarray:
         return sagitta_bound(np.asarray(self.scene.keyframes[t].gt_points[piece], np.float64))

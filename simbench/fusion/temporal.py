@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from simbench.errors import ConfigError
 from simbench.fusion.carry import rigid_map
@@ -55,17 +56,18 @@ def stacked_posterior(h: np.ndarray, y: np.ndarray, cov: np.ndarray) -> Dense:
 
     h: (E, M, 2N); y: (E, M) m; cov: (E, M, M) m², positive definite (padding rows as in
     `simbench.fusion.product.observe_linear`). H must have full column rank (every point seen).
+    One Cholesky solve per element (M runs to hundreds: a batched LU would cost twice as much).
     """
-    chol = np.linalg.cholesky(cov)
-    w = np.linalg.solve(chol, np.concatenate([h, y[..., None]], axis=2))
-    wh, wy = w[:, :, :-1], w[:, :, -1]
-    info = np.swapaxes(wh, 1, 2) @ wh
-    vec = np.einsum("emd,em->ed", wh, wy)
-    ci = np.linalg.cholesky(info)
-    eye = np.broadcast_to(np.eye(info.shape[1]), info.shape)
-    inv_c = np.linalg.solve(ci, eye)
-    post = np.swapaxes(inv_c, 1, 2) @ inv_c
-    return Dense(np.einsum("eij,ej->ei", post, vec), post, validate=False)
+    e, _, d = h.shape
+    mean = np.empty((e, d))
+    post = np.empty((e, d, d))
+    for i in range(e):
+        x = cho_solve(cho_factor(cov[i], lower=True), np.concatenate([h[i], y[i][:, None]], 1))
+        info = h[i].T @ x[:, :d]
+        f = cho_factor(info, lower=True)
+        post[i] = cho_solve(f, np.eye(d))
+        mean[i] = cho_solve(f, h[i].T @ x[:, d])
+    return Dense(mean, 0.5 * (post + np.swapaxes(post, 1, 2)), validate=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,41 +105,44 @@ def ar1_joint_covariance(
         raise ConfigError("ar1_joint_covariance: frames must be in strictly increasing order")
     rho = noise.rho
     al = noise.along_line
-    sizes = [2 * len(f.gt) for f in frames]
-    offs = np.concatenate([[0], np.cumsum(sizes)])
-    out = np.zeros((offs[-1], offs[-1]))
+    npts = [len(f.gt) for f in frames]
+    total = 2 * sum(npts)
+    out = np.zeros((total, total))
     rots = [rigid_map(f.pose, pose)[0] for f in frames]
     if al.enabled:
-        amps = [
-            np.swapaxes(m, 0, 1) @ along_line_amplitudes(al, f.gt[None], np.array([f.closed]))[0]
-            for m, f in zip(rots, frames)
-        ]
+        # latent correlation of the field over all frames' points, then one product with the
+        # amplitudes: Σ_GP[(i, a), (l, b)] = C_il (A_i A_lᵀ)_ab
+        amps = np.concatenate(
+            [
+                np.swapaxes(m, 0, 1)
+                @ along_line_amplitudes(al, f.gt[None], np.array([f.closed]))[0]
+                for m, f in zip(rots, frames)
+            ]
+        )
         kern = [_corr(al, f.s, f.s, f.period) + NUGGET * np.eye(len(f.s)) for f in frames]
         steps = [
             rho ** (frames[b].frame - frames[b - 1].frame)
             * _transition(al, frames[b - 1], frames[b], kern[b - 1])
             for b in range(1, len(frames))
         ]
+        offs = np.concatenate([[0], np.cumsum(npts)])
+        corr = np.zeros((offs[-1], offs[-1]))
         for a in range(len(frames)):
             c = kern[a]  # Cov(f_a, f_b) for b = a, a + 1, …
             for b in range(a, len(frames)):
                 if b > a:
                     c = c @ steps[b - 1].T
-                block = np.einsum("il,iac,lbc->ialb", c, amps[a], amps[b])
-                block = block.reshape(sizes[a], sizes[b])
-                out[offs[a] : offs[a + 1], offs[b] : offs[b + 1]] += block
-                if b > a:
-                    out[offs[b] : offs[b + 1], offs[a] : offs[a + 1]] += block.T
+                corr[offs[a] : offs[a + 1], offs[b] : offs[b + 1]] = c
+                corr[offs[b] : offs[b + 1], offs[a] : offs[a + 1]] = c.T
+        flat = amps.reshape(total, 2)  # row (i, a) = A_i[a, :]
+        out += (flat @ flat.T) * np.repeat(np.repeat(corr, 2, axis=0), 2, axis=1)
     if noise.rigid.enabled:
-        s_rigid = noise.rigid_cov()
-        jacs = [_rotate_rows(f.jacobian, m) for m, f in zip(rots, frames)]
-        for a in range(len(frames)):
-            for b in range(len(frames)):
-                lag = abs(frames[b].frame - frames[a].frame)
-                block = (rho**lag if lag else 1.0) * (jacs[a] @ s_rigid @ jacs[b].T)
-                out[offs[a] : offs[a + 1], offs[b] : offs[b + 1]] += block
+        jac = np.concatenate([_rotate_rows(f.jacobian, m) for m, f in zip(rots, frames)])
+        index = np.concatenate([np.full(2 * k, f.frame) for k, f in zip(npts, frames)])
+        lag = np.abs(index[:, None] - index[None, :])
+        out += rho**lag * (jac @ noise.rigid_cov() @ jac.T)
     if noise.white.enabled:
-        out[np.arange(offs[-1]), np.arange(offs[-1])] += noise.white.sigma**2
+        out[np.arange(total), np.arange(total)] += noise.white.sigma**2
     return 0.5 * (out + out.T)
 
 

@@ -11,11 +11,15 @@ block-low-rank form of the posterior.
 
 Gating, per sample: the nearest position on c must lie strictly inside c (not beyond an end),
 within `gate_lateral` of it and within `gate_heading` of its direction (a vehicle crossing or
-turning off does not count); a sample that passes for two or more centerlines is ambiguous
-(junctions, where lane connectors overlap) and dropped; a lane change moves the samples out of
-the old lane's gate and into the new one's. Per (track, centerline, point) only the sample
-nearest the point is kept, so the samples used are about one per 3 m and their deviations may
-be taken as independent.
+turning off does not count); the point it snaps to must bend by less than `max_curvature`
+(a track's centre, the midpoint of its bumpers, cuts a bend's corner by L²κ/8: 0.3 m for a
+5 m car at κ = 0.1 1/m, a junction turn); a sample that passes for two or more centerlines is
+ambiguous (junctions, where lane connectors overlap) and dropped; a lane change moves the
+samples out of the old lane's gate and into the new one's. Per (track, centerline, point)
+only the sample nearest the point is kept, so the samples used are about one per 3 m and
+their deviations may be taken as independent. (Measured on `correlated` SUMO scenes, the
+track centres that pass these gates lie within 1.5 cm of the centerline at the median, 0.15 m
+at the 90th percentile and 0.4 m at the 95th: lane changes and stops leave a heavy tail.)
 """
 
 from __future__ import annotations
@@ -33,16 +37,18 @@ from simbench.geometry import wrap_angle
 @dataclass(frozen=True)
 class TrackConfig:
     """sigma_lateral: σ_lat, m, a vehicle's deviation from its lane centre; gate_lateral: m;
-    gate_heading: rad."""
+    gate_heading: rad; max_curvature: 1/m, at the centerline point a sample snaps to."""
 
     sigma_lateral: float = 0.2
     gate_lateral: float = 1.0
     gate_heading: float = 0.5
+    max_curvature: float = 0.05
 
     def __post_init__(self) -> None:
         check_range("fusion.tracks.sigma_lateral", self.sigma_lateral, 0.0, 10.0, lo_open=True)
         check_range("fusion.tracks.gate_lateral", self.gate_lateral, 0.0, 10.0, lo_open=True)
         check_range("fusion.tracks.gate_heading", self.gate_heading, 0.0, np.pi, lo_open=True)
+        check_range("fusion.tracks.max_curvature", self.max_curvature, 0.0, 10.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,9 @@ def track_information(
         dpsi = wrap_angle(psi - np.arctan2(d[:, 1], d[:, 0]))
         t[c] = tc
         ok[c] = inside & (dist <= config.gate_lateral) & (np.abs(dpsi) <= config.gate_heading)
+    straight = _curvature(centerlines) <= config.max_curvature  # (C, N)
+    near = np.clip(np.rint(t).astype(np.int64), 0, n - 1)
+    ok &= np.take_along_axis(straight, near, 1)
     hits = ok.sum(0)
     ambiguous = int((hits > 1).sum())
     use = hits == 1
@@ -101,6 +110,17 @@ def track_information(
     np.add.at(info.precision, (cl, pi), prec)
     np.add.at(info.vector, (cl, pi), np.einsum("sab,sb->sa", prec, p))
     return info, TrackUse(len(pts), ambiguous, len(sel))
+
+
+def _curvature(lines: np.ndarray) -> np.ndarray:
+    """Turning angle per metre (C, N) at each point of lines (C, N, 2); 0 at the ends."""
+    d = np.diff(lines, axis=1)
+    h = np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+    u = d / h[..., None]
+    turn = np.arccos(np.clip((u[:, 1:] * u[:, :-1]).sum(-1), -1.0, 1.0))
+    kappa = turn / (0.5 * (h[:, 1:] + h[:, :-1]))
+    pad = np.zeros((len(lines), 1))
+    return np.concatenate([pad, kappa, pad], 1)
 
 
 def _normals(lines: np.ndarray) -> np.ndarray:
