@@ -220,6 +220,18 @@ def test_recursive_filter_static_ego_averages_and_moving_ego_gains() -> None:
     ess.update(law, classes, closed, pose)
     post2, _ = ess.update(again, classes, closed, pose)
     np.testing.assert_allclose(covariance(post2), 0.75 * covariance(law), atol=1e-10)  # γ = 1.5
+    # point information (tracks) enters what is reported, not what is tracked
+    info = PointInfo.known_points(np.eye(3, N, dtype=bool), law.mean.reshape(3, N, 2), 0.01)
+    plain = MapFusion(FusionConfig(temporal="ess", rho=0.5))
+    plain.update(law, classes, closed, pose)
+    plain.update(again, classes, closed, pose)
+    with_info, _ = ess.update(again, classes, closed, pose, info=info)  # third frame each
+    without, _ = plain.update(again, classes, closed, pose)
+    assert covariance(with_info)[0, 0, 0] < 0.5 * covariance(without)[0, 0, 0]
+    after, _ = ess.update(again, classes, closed, pose)  # fourth frame each, no info
+    np.testing.assert_allclose(
+        covariance(after), covariance(plain.update(again, classes, closed, pose)[0]), atol=1e-12
+    )
 
     # a moving ego on a straight road with the real corruptor: the fused map is better
     xs = np.linspace(-100.0, 300.0, 200)

@@ -26,6 +26,7 @@ from simbench.fusion import (
     mahalanobis_sq,
     marginals,
     observe_linear,
+    to_block_low_rank,
     to_dense,
 )
 from simbench.uncertainty import HEADS
@@ -243,3 +244,17 @@ def test_user_mistakes_raise_config_errors() -> None:
     known = condition_points(make_law("lrpd", rng), np.ones((E, N), bool), np.zeros((E, N, 2)))
     with pytest.raises(ConfigError, match="singular"):
         fuse(known, make_law("lrpd", rng))
+
+
+def test_to_block_low_rank_keeps_marginals_and_is_exact_when_it_can() -> None:
+    rng = np.random.default_rng(16)
+    low = make_law("lrpd", rng)
+    padded = to_block_low_rank(low, R + 2)
+    assert padded.rank == R + 2
+    np.testing.assert_allclose(covariance(padded), covariance(low), atol=1e-12)
+    dense = make_law("full", rng)
+    split = to_block_low_rank(dense, D)  # all eigenpairs: exact, blocks zero
+    np.testing.assert_allclose(covariance(split), dense.cov, atol=1e-10)
+    few = to_block_low_rank(dense, 4)
+    np.testing.assert_allclose(marginals(few), marginals(dense), atol=1e-10)
+    assert (np.linalg.eigvalsh(few.block) > -1e-12).all()

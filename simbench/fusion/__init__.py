@@ -42,6 +42,7 @@ from simbench.fusion.product import (
     fuse,
     observe_linear,
     observe_points,
+    to_block_low_rank,
 )
 from simbench.fusion.recursive import FusionConfig, MapFusion
 from simbench.fusion.scene import fuse_scene_rigid
@@ -78,6 +79,7 @@ __all__ = [
     "observe_linear",
     "observe_points",
     "stacked_posterior",
+    "to_block_low_rank",
     "to_dense",
     "track_information",
 ]

@@ -221,6 +221,37 @@ def compress_rank(law: BlockLowRank, max_rank: int) -> BlockLowRank:
     return BlockLowRank(law.mean, _sym(block), np.ascontiguousarray(keep), validate=False)
 
 
+def to_block_low_rank(law: Gaussian, rank: int) -> BlockLowRank:
+    """`law` as blocks plus exactly `rank` factor columns, per-point marginals exact: a
+    block-low-rank law of lower rank is padded with zero columns (exact), a higher one
+    compressed (`compress_rank`), a dense one split into its top-`rank` eigenpairs L and the
+    blocks B_i = Σ_ii − L_i L_iᵀ (positive semi-definite, since Σ − L Lᵀ is). The form the env's
+    map estimate carries (per-point marginals plus low-rank rows)."""
+    if rank < 0:
+        raise ConfigError(f"to_block_low_rank: rank must be >= 0, got {rank}")
+    if isinstance(law, BlockLowRank):
+        out = compress_rank(law, rank)
+        pad = np.zeros((*out.factor.shape[:2], rank - out.rank))
+        return BlockLowRank(
+            out.mean, out.block, np.concatenate([out.factor, pad], 2), validate=False
+        )
+    e, d = law.mean.shape
+    n = d // 2
+    vals, vecs = np.linalg.eigh(law.cov)
+    top = min(rank, d)
+    factor = np.zeros((e, d, rank))
+    factor[:, :, :top] = (
+        vecs[:, :, ::-1][:, :, :top] * np.sqrt(np.maximum(vals[:, ::-1][:, :top], 0.0))[:, None, :]
+    )
+    rows = factor.reshape(e, n, 2, rank)
+    blocks = law.cov.reshape(e, n, 2, n, 2)[:, np.arange(n), :, np.arange(n), :].transpose(
+        1, 0, 2, 3
+    )
+    return BlockLowRank(
+        law.mean, _sym(blocks - rows @ np.swapaxes(rows, -1, -2)), factor, validate=False
+    )
+
+
 def observe_linear(law: Gaussian, h: Any, y: Any, noise: Any) -> Dense:
     """`law` (as the prior of x) updated with y = H x + e, e ~ N(0, noise): the Kalman update.
 

@@ -35,7 +35,7 @@ from simbench.config import check_choice, check_range
 from simbench.fusion.associate import DEFAULT_GATE, align_order, associate
 from simbench.fusion.carry import as_observation, carry, project_points, sagitta_bound
 from simbench.fusion.laws import BlockLowRank, Dense, Gaussian, pad_rank, scale, take, to_dense
-from simbench.fusion.product import fuse, observe_linear
+from simbench.fusion.product import PointInfo, fuse, observe_linear
 from simbench.fusion.temporal import ess_factor
 
 
@@ -80,10 +80,19 @@ class MapFusion:
         self._frames = np.zeros(0, np.int64)
 
     def update(
-        self, law: Gaussian, classes: np.ndarray, closed: np.ndarray, pose: np.ndarray
+        self,
+        law: Gaussian,
+        classes: np.ndarray,
+        closed: np.ndarray,
+        pose: np.ndarray,
+        info: PointInfo | None = None,
     ) -> tuple[Gaussian, np.ndarray]:
         """Fuse this frame's estimate `law` (E elements, ego frame of `pose` = (x, y, yaw)) with
-        classes (E,) and closed (E,) flags. Returns the posteriors (E) and frames fused (E,)."""
+        classes (E,) and closed (E,) flags. Returns the posteriors (E) and frames fused (E,).
+
+        info: this frame's point information (E, N), e.g. `track_information` on the
+        centerlines; it enters the returned posteriors only, not the tracked ones, because a
+        2 s track history reappears in the next frames and would otherwise count again."""
         pose = np.asarray(pose, np.float64)
         classes = np.asarray(classes, np.int64)
         closed = np.asarray(closed, bool)
@@ -106,10 +115,11 @@ class MapFusion:
                 post = _scatter(law, cur, fused)
                 frames[cur] = self._frames[match[cur]] + 1
         self._law, self._classes, self._frames, self._pose = post, classes, frames, pose
-        if self.config.temporal == "independent" or (frames == 1).all():
-            return post, frames
-        gamma = np.array([ess_factor(int(f), self.config.rho) for f in frames])
-        return scale(post, gamma), frames
+        if self.config.temporal == "ess" and (frames > 1).any():
+            post = scale(post, np.array([ess_factor(int(f), self.config.rho) for f in frames]))
+        if info is not None:
+            post = fuse(post, info=info)
+        return post, frames
 
     def _fuse(self, new: Gaussian, old: Gaussian) -> Gaussian:
         """Posteriors of matched pairs (M elements each): block-low-rank where aligned."""

@@ -35,11 +35,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from simbench.errors import ConfigError
-from simbench.fusion.associate import associate
-from simbench.fusion.carry import carry, interpolation_rows, rigid_map, sagitta_bound
+from simbench.fusion.carry import carry, interpolation_rows, sagitta_bound
 from simbench.fusion.laws import Dense, covariance, take, to_dense
 from simbench.fusion.product import PointInfo, condition_points, fuse
 from simbench.fusion.scene import fuse_scene_rigid
+from simbench.fusion.table_checks import Checks, smooth_at
 from simbench.fusion.table_data import (
     Estimates,
     KeyframeLike,
@@ -47,13 +47,13 @@ from simbench.fusion.table_data import (
     Scene,
     default_laws,
     estimate_row,
+    geometry_of,
     rms_sigma,
     seen_rows,
     split_scenes,
 )
 from simbench.fusion.table_stats import STATS, element_stats, gain, summarise
 from simbench.fusion.temporal import (
-    FrameGeometry,
     ar1_joint_covariance,
     ess_factor,
     stacked_posterior,
@@ -111,7 +111,7 @@ def fusion_table(
         rho = noise.rho if config.rho is None else config.rho
         scenes = split_scenes(kfs)
         cells: dict[tuple[str, int, str], dict[tuple[int, int], np.ndarray]] = {}
-        checks = _Checks(config.interp_tol)
+        checks = Checks(config.interp_tol)
         for si, scene in enumerate(scenes):
             ev = _SceneEval(scene, noise, specs, config, rho, rng)
             for t in range(max(config.frames) - 1, len(scene.keyframes)):
@@ -266,7 +266,7 @@ class _SceneEval:
             else:
                 pos = np.interp(s_j, s_t, np.arange(n, dtype=np.float64))
                 valid = (s_j >= s_t[0] - 1e-6) & (s_j <= s_t[-1] + 1e-6)
-                valid &= _smooth_at(pos, self._bound(t, piece), self.cfg.interp_tol)
+                valid &= smooth_at(pos, self._bound(t, piece), self.cfg.interp_tol)
             if not valid.any():
                 continue
             carried = carry(law, np.asarray(kf.ego_pose, np.float64), pose_t)
@@ -276,7 +276,7 @@ class _SceneEval:
             parts.append((j, ci, coord, h, carried.mean[0][coord], own))
         joint = None
         if spec.temporal == "exact":
-            geoms = [self._geometry(j, k) for j, k in chain[parts[0][1] :]]
+            geoms = [geometry_of(sc, j, k) for j, k in chain[parts[0][1] :]]
             joint = (parts[0][1], ar1_joint_covariance(geoms, self.noise, pose_t))
         return parts, joint
 
@@ -302,110 +302,6 @@ class _SceneEval:
 
     def _bound(self, t: int, piece: int) -> np.ndarray:
         return sagitta_bound(np.asarray(self.scene.keyframes[t].gt_points[piece], np.float64))
-
-    def _geometry(self, j: int, k: int) -> FrameGeometry:
-        return self._geometry_of(self.scene, j, k)
-
-    @staticmethod
-    def _geometry_of(scene: Scene, j: int, k: int) -> FrameGeometry:
-        """The corruptor's view of piece k of keyframe j (`ar1_joint_covariance`'s input)."""
-        kf = scene.keyframes[j]
-        rows = np.flatnonzero(np.asarray(kf.obs_gt_index) == k)
-        n = kf.gt_points.shape[1]
-        jac = np.asarray(kf.obs_rigid_jacobian[rows[0]]) if len(rows) else np.zeros((2 * n, 3))
-        s = scene.s[j][k]
-        closed = bool(kf.gt_closed[k])
-        return FrameGeometry(
-            frame=j,
-            pose=np.asarray(kf.ego_pose, np.float64),
-            gt=np.asarray(kf.gt_points[k], np.float64),
-            s=s,
-            jacobian=jac,
-            closed=closed,
-            period=float(s[-1] - s[0]) if closed else np.inf,
-        )
-
-
-class _Checks:
-    """Side measurements: does `associate` (on the observations' means, carried) agree with the
-    ground-truth links; how closely the rebuilt single-frame Σ_true matches the stored one
-    (relative to its largest entry); the RMS of the linear-interpolation model on the ground
-    truth (a previous frame's GT points against the current GT interpolated at their
-    arclength: the model error of entering earlier frames, m)."""
-
-    def __init__(self, interp_tol: float) -> None:
-        self.interp_tol = interp_tol
-        self.dropped = 0
-        self.agree = self.pairs = 0
-        self.rebuilt_err = 0.0
-        self.interp_sq = 0.0
-        self.interp_n = 0
-
-    def scene(self, scene: Scene, noise: NoiseConfig) -> None:
-        kfs = scene.keyframes
-        for t, kf in enumerate(kfs):
-            rows = seen_rows(kf)
-            pieces = np.asarray(kf.obs_gt_index)[rows]
-            pose = np.asarray(kf.ego_pose, np.float64)
-            if t % 5 == 0:
-                for r, k in zip(rows, pieces):
-                    geom = _SceneEval._geometry_of(scene, t, int(k))
-                    rebuilt = ar1_joint_covariance([geom], noise, pose)
-                    stored = np.asarray(kf.obs_cov[r], np.float64)
-                    err = np.abs(rebuilt - stored).max() / np.abs(stored).max()
-                    self.rebuilt_err = max(self.rebuilt_err, float(err))
-            if t == 0:
-                continue
-            a = kfs[t - 1]
-            rows_a = seen_rows(a)
-            m, shift = rigid_map(np.asarray(a.ego_pose), pose)
-            prev_pts = np.asarray(a.obs_points, np.float64)[rows_a] @ m + shift
-            found = associate(
-                prev_pts,
-                np.asarray(a.obs_classes)[rows_a],
-                np.asarray(kf.obs_points, np.float64)[rows],
-                np.asarray(kf.obs_classes)[rows],
-            )
-            pieces_a = np.asarray(a.obs_gt_index)[rows_a]
-            for i, k in enumerate(pieces):
-                link = int(scene.prev[t][k])
-                truth = np.flatnonzero(pieces_a == link) if link >= 0 else np.zeros(0, int)
-                want = int(truth[0]) if len(truth) else -1
-                self.agree += int(found[i] == want)
-                self.pairs += 1
-                if link < 0 or bool(kf.gt_closed[k]):
-                    continue
-                s_t, s_a = scene.s[t][k], scene.s[t - 1][link]
-                inside = (s_a >= s_t[0]) & (s_a <= s_t[-1])
-                gt_t = np.asarray(kf.gt_points[k], np.float64)
-                pos = np.interp(s_a, s_t, np.arange(len(s_t)))
-                smooth = _smooth_at(pos, sagitta_bound(gt_t), self.interp_tol)
-                self.dropped += int((inside & ~smooth).sum())
-                inside &= smooth
-                gt_a = np.asarray(a.gt_points[link], np.float64)[inside] @ m + shift
-                pos = np.interp(s_a[inside], s_t, np.arange(len(s_t)))
-                h = interpolation_rows(pos[None], np.ones((1, len(pos)), bool), len(s_t))[0]
-                self.interp_sq += float(((h @ gt_t.ravel() - gt_a.ravel()) ** 2).sum())
-                self.interp_n += int(inside.sum())
-
-    def summary(self) -> dict[str, object]:
-        return {
-            "association_agreement": round(self.agree / max(self.pairs, 1), 5),
-            "association_pairs": self.pairs,
-            "rebuilt_sigma_true_max_rel_err": float(f"{self.rebuilt_err:.3g}"),
-            "interpolation_model_rms_m": float(
-                f"{np.sqrt(self.interp_sq / max(self.interp_n, 1)):.3g}"
-            ),
-            "interpolation_points_dropped": round(
-                self.dropped / max(self.dropped + self.interp_n, 1), 5
-            ),
-        }
-
-
-def _smooth_at(pos: np.ndarray, bound: np.ndarray, tol: float) -> np.ndarray:
-    """Positions (M,) whose interpolation segment is within `tol` of the line (or on a point)."""
-    seg = np.clip(np.floor(pos).astype(np.int64), 0, len(bound) - 1)
-    return (bound[seg] <= tol) | (np.abs(pos - np.rint(pos)) < 1e-6)
 
 
 def _cluster_sums(cell: dict, clusters: list) -> np.ndarray:

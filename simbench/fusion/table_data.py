@@ -25,6 +25,7 @@ import numpy as np
 from simbench.errors import ConfigError
 from simbench.fusion.carry import project_points
 from simbench.fusion.laws import Gaussian, det_law, full_law, iid_law, take
+from simbench.fusion.temporal import FrameGeometry
 from simbench.geometry import ego_to_world
 
 LINK_TOLERANCE = 0.1  # metres
@@ -205,6 +206,26 @@ def rms_sigma(keyframes: Sequence[KeyframeLike]) -> float:
     if count == 0:
         raise ConfigError("the keyframes hold no element seen in full")
     return float(np.sqrt(total / count))
+
+
+def geometry_of(scene: Scene, j: int, k: int) -> FrameGeometry:
+    """The corruptor's view of piece k of keyframe j (`ar1_joint_covariance`'s input); the
+    rigid Jacobian is the observation's (zeros for a piece not observed: its rows are unused)."""
+    kf = scene.keyframes[j]
+    rows = np.flatnonzero(np.asarray(kf.obs_gt_index) == k)
+    n = kf.gt_points.shape[1]
+    jac = np.asarray(kf.obs_rigid_jacobian[rows[0]]) if len(rows) else np.zeros((2 * n, 3))
+    s = scene.s[j][k]
+    closed = bool(kf.gt_closed[k])
+    return FrameGeometry(
+        frame=j,
+        pose=np.asarray(kf.ego_pose, np.float64),
+        gt=np.asarray(kf.gt_points[k], np.float64),
+        s=s,
+        jacobian=jac,
+        closed=closed,
+        period=float(s[-1] - s[0]) if closed else np.inf,
+    )
 
 
 def estimate_row(est: Estimates, piece: int) -> Gaussian | None:
