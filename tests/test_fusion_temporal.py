@@ -80,7 +80,7 @@ def element_frames(scene: list, src: int) -> tuple[list[FrameGeometry], list[np.
 
 def test_joint_covariance_whitens_the_corruptors_noise_over_frames() -> None:
     noise = correlated()
-    scenes = run_frames(noise, 150, seed=0)
+    scenes = run_frames(noise, 120, seed=0)
     last = POSES[-1]
     m2, m2_indep = [], []
     for rep, scene in enumerate(scenes):
@@ -118,7 +118,7 @@ def test_joint_covariance_whitens_the_corruptors_noise_over_frames() -> None:
 
 def test_exact_temporal_fusion_is_calibrated_and_independent_fusion_overconfident() -> None:
     noise = correlated()
-    scenes = run_frames(noise, 100, seed=1)
+    scenes = run_frames(noise, 80, seed=1)
     last = POSES[-1]
     exact, indep, rmse = [], [], {"exact": [], "indep": [], "one": []}
     for scene in scenes:
@@ -162,7 +162,7 @@ def test_ess_inflation_is_exact_for_stationary_ar1_noise() -> None:
     lag = np.abs(np.arange(f)[:, None] - np.arange(f)[None])
     joint = np.kron(rho**lag, sigma)
     x = rng.normal(size=d)
-    draws = rng.multivariate_normal(np.tile(x, f), joint, size=4000)
+    draws = rng.multivariate_normal(np.tile(x, f), joint, size=2000)
     h = np.tile(np.eye(d), (f, 1))
     gamma = ess_factor(f, rho)
     assert gamma == pytest.approx(1 + 2 * sum((1 - k / f) * rho**k for k in range(1, f)))

@@ -21,15 +21,20 @@ def smooth_at(pos: np.ndarray, bound: np.ndarray, tol: float) -> np.ndarray:
 class Checks:
     """Side measurements: does `associate` (on the observations' means, carried) agree with the
     ground-truth links; how closely the rebuilt single-frame Σ_true matches the stored one
-    (relative to its largest entry); the RMS of the linear-interpolation model on the ground
-    truth (a previous frame's GT points against the current GT interpolated at their
-    arclength: the model error of entering earlier frames, m)."""
+    (relative to its largest entry: the worst, and the fraction of elements off by > 1 %; on
+    `correlated` 1.3 %, crossings and boundaries where the arclength rebuilt from the samples is
+    not the corruptor's: `Corruptor._arclength` gives an open piece of a world ring that crosses
+    the ring's start `linspace(loc0, loc1)` the long way round); the RMS of the
+    linear-interpolation model on the ground truth (a previous frame's GT points against the
+    current GT interpolated at their arclength: the model error of entering earlier frames, m).
+    """
 
     def __init__(self, interp_tol: float) -> None:
         self.interp_tol = interp_tol
         self.dropped = 0
         self.agree = self.pairs = 0
         self.rebuilt_err = 0.0
+        self.rebuilt_n = self.rebuilt_bad = 0
         self.interp_sq = 0.0
         self.interp_n = 0
 
@@ -46,6 +51,8 @@ class Checks:
                     stored = np.asarray(kf.obs_cov[r], np.float64)
                     err = np.abs(rebuilt - stored).max() / np.abs(stored).max()
                     self.rebuilt_err = max(self.rebuilt_err, float(err))
+                    self.rebuilt_n += 1
+                    self.rebuilt_bad += int(err > 1e-2)
             if t == 0:
                 continue
             a = kfs[t - 1]
@@ -85,6 +92,7 @@ class Checks:
             "association_agreement": round(self.agree / max(self.pairs, 1), 5),
             "association_pairs": self.pairs,
             "rebuilt_sigma_true_max_rel_err": float(f"{self.rebuilt_err:.3g}"),
+            "rebuilt_sigma_true_off_by_1pct": round(self.rebuilt_bad / max(self.rebuilt_n, 1), 5),
             "interpolation_model_rms_m": float(
                 f"{np.sqrt(self.interp_sq / max(self.interp_n, 1)):.3g}"
             ),

@@ -29,7 +29,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from simbench.errors import ConfigError
 from simbench.fusion.carry import rigid_map
@@ -56,17 +55,18 @@ def stacked_posterior(h: np.ndarray, y: np.ndarray, cov: np.ndarray) -> Dense:
 
     h: (E, M, 2N); y: (E, M) m; cov: (E, M, M) m², positive definite (padding rows as in
     `simbench.fusion.product.observe_linear`). H must have full column rank (every point seen).
-    One Cholesky solve per element (M runs to hundreds: a batched LU would cost twice as much).
+    One solve with cov per element: Λ = Hᵀ cov⁻¹ H, μ = Λ⁻¹ Hᵀ cov⁻¹ y.
     """
     e, _, d = h.shape
     mean = np.empty((e, d))
     post = np.empty((e, d, d))
     for i in range(e):
-        x = cho_solve(cho_factor(cov[i], lower=True), np.concatenate([h[i], y[i][:, None]], 1))
+        x = np.linalg.solve(cov[i], np.concatenate([h[i], y[i][:, None]], 1))
         info = h[i].T @ x[:, :d]
-        f = cho_factor(info, lower=True)
-        post[i] = cho_solve(f, np.eye(d))
-        mean[i] = cho_solve(f, h[i].T @ x[:, d])
+        z = np.linalg.solve(
+            0.5 * (info + info.T), np.concatenate([np.eye(d), (h[i].T @ x[:, d])[:, None]], 1)
+        )
+        post[i], mean[i] = z[:, :d], z[:, d]
     return Dense(mean, 0.5 * (post + np.swapaxes(post, 1, 2)), validate=False)
 
 
