@@ -52,8 +52,9 @@ LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
     ("cli", frozenset({"cli", "__main__"})),
 )
 # Imports between packages of one layer that the design allows (importer, imported): fusion
-# reads the perception's observations, scores read the traffic's rules (never the reverse).
-WITHIN_LAYER = frozenset({("fusion", "perception"), ("metrics", "traffic")})
+# reads the perception's observations and associates elements with the metrics' ordering-
+# invariant Chamfer matching, scores read the traffic's rules (never the reverse).
+WITHIN_LAYER = frozenset({("fusion", "perception"), ("fusion", "metrics"), ("metrics", "traffic")})
 # Downward imports the design still rules out: (importer, imported) -> why.
 FORBIDDEN = {
     ("env", "train"): "the env loads trained runs through models/ (inference), not training code",
