@@ -171,22 +171,35 @@ def to_dict(config: Any) -> dict[str, Any]:
     return plain(config)
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file, turning missing files and syntax errors into one-line errors."""
+def load_toml(path: str | Path, allow_empty: bool = True) -> dict[str, Any]:
+    """Read a TOML file, turning missing files and syntax errors into one-line errors.
+
+    allow_empty: False makes a file without a single key (empty, or only comments) an error:
+    for a config that would otherwise silently mean "every default" (a full default training
+    from an empty file is more often a mistake than a wish).
+    """
     path = Path(path)
     if not path.is_file():
         raise InputFileError(f"config file not found: {path}")
     try:
         with path.open("rb") as f:
-            return tomllib.load(f)
+            data = tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
         raise InputFileError(f"malformed TOML in {path}: {exc}") from None
     except UnicodeDecodeError as exc:  # TOML is UTF-8 by definition
         raise InputFileError(
             f"{path} is not UTF-8 text (byte {exc.start}); save it as UTF-8"
         ) from None
+    except RecursionError:
+        raise InputFileError(f"malformed TOML in {path}: nested too deeply") from None
     except OSError as exc:
         raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not data and not allow_empty:
+        raise ConfigError(
+            f"{path} is empty (no table, no key); write the settings into it, or pass "
+            "--defaults to use every default"
+        )
+    return data
 
 
 def replace(config: C, **changes: Any) -> C:

@@ -136,12 +136,17 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     return SCENARIO_DIR / f"{name_or_path}.toml"
 
 
-def load_scenario(name_or_path: str | Path = DEFAULT_SCENARIO) -> Scenario:
+def load_scenario(
+    name_or_path: str | Path = DEFAULT_SCENARIO, allow_empty: bool = False
+) -> Scenario:
     """The scenario of a TOML file or built-in name. The road source's file params
     (`RoadSource.path_params`, e.g. `road.sumo.net_file`) given as relative paths are made
-    absolute against the scenario file's directory, so the scenario works from any cwd."""
+    absolute against the scenario file's directory, so the scenario works from any cwd. An
+    empty file is an error unless `allow_empty` (then it is the default scenario)."""
+    if not str(name_or_path).strip():
+        raise ConfigError("the scenario is an empty name; give a scenario file or preset name")
     path = resolve_scenario_path(name_or_path)
-    scenario = scenario_from_dict(load_toml(path), name=path.stem)
+    scenario = scenario_from_dict(load_toml(path, allow_empty), name=path.stem)
     return _resolve_paths(scenario, path.resolve().parent)
 
 
