@@ -131,8 +131,12 @@ def test_reader_indexes_across_shards_and_names_a_corrupt_shard(tmp_path):
         open_dataset(tmp_path, verify=True)
     ds = open_dataset(tmp_path)
     ds[0]  # the intact shard still reads
-    with pytest.raises(DataError, match=r"shard-00001\.npz is corrupted \(kf00000/obs_points"):
+    # A reader checks each shard's sha256 the first time it reads from it ...
+    with pytest.raises(DataError, match=r"shard-00001\.npz in .* corrupted \(checksum"):
         ds[4]
+    # ... and a shard read on its own fails cleanly too (CRC or inflate).
+    with pytest.raises(DataError, match=r"shard-00001\.npz is corrupted \(kf00000/obs_points"):
+        ShardReader(shard).read(0)
     shard.unlink()
     with pytest.raises(DataError, match="missing"):
         open_dataset(tmp_path)[len(ds) - 1]

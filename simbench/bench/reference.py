@@ -28,7 +28,7 @@ from typing import Any
 from simbench import __version__
 from simbench.bench.journal import spec_hash
 from simbench.errors import DataError, InputFileError, SimbenchError
-from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.io import atomic_write_bytes, atomic_write_json, read_json
 
 REFERENCE_ROOT = Path(__file__).resolve().parents[2] / "models" / "reference"
 REFERENCE_FILE = "reference.json"
@@ -78,9 +78,9 @@ def find_reference(root: Path, preset: str, name: str, recipe: dict[str, Any]) -
     remake = f"remake it with `simbench bench --preset {preset} --make-reference`"
     meta_path = path / REFERENCE_FILE
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path, "reference record")
         recorded, weights_sha = meta["recipe_sha256"], meta["weights_sha256"]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (DataError, KeyError, TypeError):
         raise DataError(
             f"reference checkpoint {path} has no readable {REFERENCE_FILE}; {remake}"
         ) from None
@@ -122,15 +122,16 @@ def missing_reference_error(root: Path, preset: str, name: str) -> InputFileErro
 
 
 def install_reference(ref: Path, work: Path) -> dict[str, Any]:
-    """Copy the loadable files of reference `ref` into the run directory `work`."""
+    """Copy the loadable files of reference `ref` into the run directory `work`, with its
+    ``reference.json``: the weights' recorded sha256 that the run loaders check."""
     work.mkdir(parents=True)
-    for file in RUN_FILES[model_kind(ref.name)]:
+    for file in (*RUN_FILES[model_kind(ref.name)], REFERENCE_FILE):
         shutil.copyfile(ref / file, work / file)
     return {"reference": str(ref), "weights_sha256": file_sha256(work / WEIGHTS)}
 
 
 def reference_weights_sha(ref: Path) -> str:
-    return json.loads((ref / REFERENCE_FILE).read_text())["weights_sha256"]
+    return read_json(ref / REFERENCE_FILE, "reference record")["weights_sha256"]
 
 
 def write_reference(

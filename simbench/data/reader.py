@@ -25,8 +25,10 @@ class Dataset(Sequence[Keyframe]):
     """The keyframes of a generated dataset, in (scene, step) order.
 
     len(ds) keyframes; ds[i] reads keyframe i from its shard (a few small zip members, no
-    whole-shard decode). At most `MAX_OPEN_SHARDS` shard files are kept open. Safe to hand to
-    torch DataLoader workers: open files are not carried across processes.
+    whole-shard decode). Each shard's size and sha256 are checked against the manifest the
+    first time it is read, so a damaged or edited shard is an error, never data. At most
+    `MAX_OPEN_SHARDS` shard files are kept open. Safe to hand to torch DataLoader workers:
+    open files are not carried across processes.
     """
 
     def __init__(self, root: str | Path) -> None:
@@ -36,6 +38,7 @@ class Dataset(Sequence[Keyframe]):
         counts = [s.counts["keyframes"] for s in self.shards]
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._readers: OrderedDict[int, ShardReader] = OrderedDict()
+        self._verified: set[int] = set()
 
     # --- metadata --------------------------------------------------------------------------
     @property
@@ -101,6 +104,7 @@ class Dataset(Sequence[Keyframe]):
             path = self.root / self.shards[shard].file
             if not path.is_file():
                 raise DataError(f"shard {path} listed in the manifest is missing")
+            self._verify_shard(shard)
             reader = ShardReader(path)
             if len(reader) != self.shards[shard].counts["keyframes"]:
                 raise DataError(
@@ -119,15 +123,23 @@ class Dataset(Sequence[Keyframe]):
     def verify(self) -> None:
         """Check every shard's size and sha256 against the manifest; a mismatch raises
         `DataError` naming the shard."""
-        for rec in self.shards:
-            path = self.root / rec.file
-            if not path.is_file():
-                raise DataError(f"shard {rec.file} is missing from {self.root}")
-            if path.stat().st_size != rec.bytes or file_sha256(path) != rec.sha256:
-                raise DataError(
-                    f"shard {rec.file} in {self.root} is corrupted (checksum differs from the "
-                    "manifest); regenerate it with the same `simbench generate` command"
-                )
+        for pos in range(len(self.shards)):
+            self._verify_shard(pos)
+
+    def _verify_shard(self, pos: int) -> None:
+        """Check shard `pos` against the manifest, once per dataset object."""
+        if pos in self._verified:
+            return
+        rec = self.shards[pos]
+        path = self.root / rec.file
+        if not path.is_file():
+            raise DataError(f"shard {rec.file} is missing from {self.root}")
+        if path.stat().st_size != rec.bytes or file_sha256(path) != rec.sha256:
+            raise DataError(
+                f"shard {rec.file} in {self.root} is corrupted (checksum differs from the "
+                "manifest); regenerate it with the same `simbench generate` command"
+            )
+        self._verified.add(pos)
 
     def close(self) -> None:
         for reader in self._readers.values():

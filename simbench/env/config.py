@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from simbench.config import check_choice, check_range
+from simbench.config import ADDED_FIELD, check_choice, check_range
 from simbench.env.backends import ENV_BACKENDS
 from simbench.env.kinematics import BicycleModel
 from simbench.env.perception.forecasters import FORECASTERS
@@ -94,6 +94,8 @@ class ClosedLoopConfig:
         "oracle" (constant velocity of the true states), "constant_velocity" (from the last two
         history positions) and "predictor" (a trained predictor, `predictor_run`).
     predictor_run: a finished predictor run directory (forecaster = "predictor" only).
+    trust_unverified: load a mapper_run / predictor_run whose weights have no recorded sha256
+        (a recorded one that differs is refused all the same).
     include_agent_states: add the agents' current [x, y, yaw, vx, vy] to the observation.
     terminate_on_collision / terminate_on_offroad: end the episode when the ego hits a
         vehicle / its centre leaves the drivable area.
@@ -126,6 +128,7 @@ class ClosedLoopConfig:
     min_score: float | None = None
     forecaster: str = "constant_velocity"
     predictor_run: str | None = None
+    trust_unverified: bool = field(default=False, metadata=ADDED_FIELD)
     include_agent_states: bool = False
     terminate_on_collision: bool = True
     terminate_on_offroad: bool = True

@@ -31,7 +31,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from simbench.errors import DataError
-from simbench.io import atomic_write_bytes
+from simbench.io import atomic_write_bytes, read_json
 
 CHECKPOINT_VERSION = 1
 _STEP_DIR = re.compile(r"^step-(\d{8})$")
@@ -156,46 +156,61 @@ def list_checkpoints(root: str | Path) -> list[Path]:
     return sorted(found, key=lambda p: p.name)
 
 
-def _read_verified(path: Path, expected_sha: str | None) -> bytes:
+def read_verified(path: Path, expected_sha: object, trust_unverified: bool = False) -> bytes:
+    """The bytes of weights file `path`, checked against the sha256 recorded for it.
+
+    A missing file, a digest that differs and (unless `trust_unverified`) a missing digest
+    raise `DataError`: weights that cannot be verified could be any weights.
+    """
     if not path.is_file():
-        raise DataError(f"checkpoint file missing: {path}")
+        raise DataError(f"weights file missing: {path}")
     data = path.read_bytes()
-    if expected_sha is not None and sha256_bytes(data) != expected_sha:
-        raise DataError(f"checkpoint file {path} is corrupted or truncated (sha256 mismatch)")
+    if not isinstance(expected_sha, str) or not expected_sha:
+        if trust_unverified:
+            return data
+        raise DataError(
+            f"{path} has no recorded sha256, so it cannot be verified; pass "
+            "--trust-unverified to load it anyway"
+        )
+    if sha256_bytes(data) != expected_sha:
+        raise DataError(f"{path} is corrupted or truncated (sha256 mismatch)")
     return data
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Load and verify the checkpoint directory `path`."""
+def load_checkpoint(path: str | Path, trust_unverified: bool = False) -> Checkpoint:
+    """Load and verify the checkpoint directory `path` (see `read_verified`)."""
     path = Path(path)
     state_path = path / STATE_FILE
     if not state_path.is_file():
         raise DataError(f"checkpoint {path} has no {STATE_FILE}")
-    try:
-        state = json.loads(state_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"checkpoint {state_path} is corrupted: {exc}") from None
+    state = read_json(state_path, "checkpoint state")
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+        found = state.get("version") if isinstance(state, dict) else None
         raise DataError(
-            f"checkpoint {path} has unsupported version {state.get('version')!r}; "
-            f"expected {CHECKPOINT_VERSION}"
+            f"checkpoint {path} has unsupported version {found!r}; expected {CHECKPOINT_VERSION}"
         )
-    files = state.get("files", {})
+    files = state.get("files")
+    files = files if isinstance(files, dict) else {}
     model = tensors_from_bytes(
-        _read_verified(path / MODEL_FILE, files.get(MODEL_FILE)), str(path / MODEL_FILE)
+        read_verified(path / MODEL_FILE, files.get(MODEL_FILE), trust_unverified),
+        str(path / MODEL_FILE),
     )
     opt_tensors = tensors_from_bytes(
-        _read_verified(path / OPTIM_FILE, files.get(OPTIM_FILE)), str(path / OPTIM_FILE)
+        read_verified(path / OPTIM_FILE, files.get(OPTIM_FILE), trust_unverified),
+        str(path / OPTIM_FILE),
     )
     extra = {k[len("extra/") :]: v for k, v in opt_tensors.items() if k.startswith("extra/")}
-    optimizer = unflatten_optimizer_state(opt_tensors, state["optimizer"])
+    try:
+        optimizer = unflatten_optimizer_state(opt_tensors, state["optimizer"])
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DataError(f"checkpoint {state_path} is damaged ({type(exc).__name__})") from None
     return Checkpoint(path, model, optimizer, extra, state)
 
 
-def latest_checkpoint(root: str | Path) -> Checkpoint | None:
+def latest_checkpoint(root: str | Path, trust_unverified: bool = False) -> Checkpoint | None:
     """The newest checkpoint under `root`, verified; None when there is none."""
     found = list_checkpoints(root)
-    return load_checkpoint(found[-1]) if found else None
+    return load_checkpoint(found[-1], trust_unverified) if found else None
 
 
 __all__ = [
@@ -204,6 +219,7 @@ __all__ = [
     "latest_checkpoint",
     "list_checkpoints",
     "load_checkpoint",
+    "read_verified",
     "save_checkpoint",
     "tensors_from_bytes",
     "tensors_to_bytes",

@@ -85,6 +85,8 @@ class ForecasterSettings(Protocol):
     def history_steps(self) -> int: ...
     @property
     def predictor_run(self) -> str | None: ...
+    @property
+    def trust_unverified(self) -> bool: ...
 
 
 class Forecaster(ABC):
@@ -173,6 +175,7 @@ class PredictorForecaster(Forecaster):
         history_steps: int,
         run: str | Path,
         dt: float = 0.1,
+        trust_unverified: bool = False,
     ) -> None:
         super().__init__(num_modes, future_steps, dt)
         import torch
@@ -180,7 +183,7 @@ class PredictorForecaster(Forecaster):
         from simbench.models.predictor.run import load_predictor
 
         self._torch = torch
-        self.model, cfg, _ = load_predictor(run)
+        self.model, cfg, _ = load_predictor(run, trust_unverified)
         mc = cfg.model
         if mc.num_modes != num_modes or mc.future_steps != future_steps:
             raise ConfigError(
@@ -203,7 +206,12 @@ class PredictorForecaster(Forecaster):
         if not config.predictor_run:
             raise ConfigError("forecaster = 'predictor' needs predictor_run")
         return cls(
-            config.num_modes, config.future_steps, config.history_steps, config.predictor_run, dt
+            config.num_modes,
+            config.future_steps,
+            config.history_steps,
+            config.predictor_run,
+            dt,
+            config.trust_unverified,
         )
 
     def _extras(self, history: AgentHistory, m: MapEstimate, a1: int, pad, t) -> dict:

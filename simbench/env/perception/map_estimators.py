@@ -58,6 +58,8 @@ class EstimatorSettings(Protocol):
     def mapper_run(self) -> str | None: ...
     @property
     def min_score(self) -> float | None: ...
+    @property
+    def trust_unverified(self) -> bool: ...
 
 
 class MapEstimator(ABC):
@@ -231,13 +233,20 @@ class MapperMap(MapEstimator):
     name = "mapper"
     batched = True
 
-    def __init__(self, run: str | Path, bev: BevRange, num_points: int, min_score: float) -> None:
+    def __init__(
+        self,
+        run: str | Path,
+        bev: BevRange,
+        num_points: int,
+        min_score: float,
+        trust_unverified: bool = False,
+    ) -> None:
         import torch
 
         from simbench.models.mapper.run import load_mapper_run
 
         self._torch = torch
-        self.model, config, meta = load_mapper_run(run)
+        self.model, config, meta = load_mapper_run(run, trust_unverified=trust_unverified)
         mc = config.model
         if mc.bev != bev or mc.num_points != num_points:
             raise ConfigError(
@@ -258,7 +267,7 @@ class MapperMap(MapEstimator):
         if not config.mapper_run:
             raise ConfigError("map_estimator = 'mapper' needs mapper_run")
         min_score = DEFAULT_MIN_SCORE if config.min_score is None else config.min_score
-        return cls(config.mapper_run, bev, num_points, min_score)
+        return cls(config.mapper_run, bev, num_points, min_score, config.trust_unverified)
 
     def estimate(self, patch: MapPatch, obs: Observation | None, rank: int) -> MapEstimate:
         return self.estimate_batch([(patch, obs, rank)])[0]

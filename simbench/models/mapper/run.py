@@ -8,16 +8,16 @@ loaded. Loading needs no training code: the env, evaluation and the bench read r
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
 
 from simbench.errors import DataError, InputFileError
+from simbench.io import read_json
 from simbench.models.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
-    sha256_bytes,
+    read_verified,
     tensors_from_bytes,
 )
 from simbench.models.device import parse_device
@@ -35,31 +35,34 @@ def build_mapper(cfg: ModelConfig, seed: int) -> Mapper:
         return Mapper(cfg)
 
 
-def load_mapper_run(run: str | Path, device: str = "cpu") -> tuple[Mapper, MapperConfig, dict]:
+def load_mapper_run(
+    run: str | Path, device: str = "cpu", trust_unverified: bool = False
+) -> tuple[Mapper, MapperConfig, dict]:
     """Load a trained mapper from a run directory (final weights, else the newest checkpoint).
 
     Returns (model in eval mode, its config, metadata). A missing or corrupted run raises a
-    `SimbenchError` naming the file.
+    `SimbenchError` naming the file; so do weights without a recorded sha256 unless
+    `trust_unverified` (`simbench.models.checkpoint.read_verified`).
     """
     run = Path(run)
     if not run.is_dir():
         raise InputFileError(f"run directory not found: {run}")
     meta_path = run / FINAL_META
     if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"{meta_path} is corrupted: {exc}") from None
+        meta = read_json(meta_path, "mapper run metadata")
+        if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+            raise DataError(
+                f"{meta_path} is damaged: not an object with the run's config; it does not "
+                "have the layout `simbench train mapper` writes"
+            )
         weights_path = run / FINAL_WEIGHTS
         if not weights_path.is_file():
             raise DataError(f"{weights_path} is missing")
-        raw = weights_path.read_bytes()
-        if sha256_bytes(raw) != meta.get("sha256"):
-            raise DataError(f"{weights_path} is corrupted or truncated (sha256 mismatch)")
+        raw = read_verified(weights_path, meta.get("sha256"), trust_unverified)
         state = tensors_from_bytes(raw, str(weights_path))
         config = mapper_config_from_dict(meta["config"])
     elif list_checkpoints(run / "checkpoints"):
-        ckpt = latest_checkpoint(run / "checkpoints")
+        ckpt = latest_checkpoint(run / "checkpoints", trust_unverified)
         assert ckpt is not None
         state = ckpt.model
         config = mapper_config_from_dict(ckpt.state["run"]["config"])

@@ -17,7 +17,6 @@ out of the ego metrics (`agent_mask` false) while the other agents are still use
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,7 @@ from simbench.data.map_estimate import MapEstimate
 from simbench.data.reader import Dataset, open_dataset
 from simbench.errors import DataError, InputFileError, SimbenchError
 from simbench.geometry import wrap_angle
-from simbench.io import load_npz
+from simbench.io import load_npz_bytes, read_json
 from simbench.models.predictor.inputs import PredictorInput
 from simbench.models.predictor.map_features import (
     INVARIANT_DIM,
@@ -121,6 +120,21 @@ class AgentSample:
         )
 
 
+def _check_shard_record(rec: Any, manifest: Path) -> tuple[str, str]:
+    """(file name, sha256) of a shard record of an export manifest; a name that is not a
+    plain file name (a path, "..", empty) would read a file outside the export."""
+    if not isinstance(rec, dict):
+        raise DataError(f"predictions manifest {manifest}: shard record {rec!r} is not an object")
+    name, digest = rec.get("file"), rec.get("sha256")
+    if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
+        raise DataError(
+            f"predictions manifest {manifest}: shard file {name!r} is not a plain file name"
+        )
+    if not isinstance(digest, str) or len(digest) != 64:
+        raise DataError(f"predictions manifest {manifest}: shard {name} has no sha256")
+    return name, digest
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -139,10 +153,7 @@ class PredictionStore:
         path = self.root / MANIFEST_NAME
         if not path.is_file():
             raise InputFileError(f"no mapper predictions at {self.root} (manifest.json missing)")
-        try:
-            self.manifest: dict[str, Any] = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"corrupted predictions manifest {path}: {exc}") from None
+        self.manifest: dict[str, Any] = read_json(path, "predictions manifest")
         if not isinstance(self.manifest, dict) or self.manifest.get("kind") != "mapper_predictions":
             raise DataError(f"{self.root} is not a mapper export (kind != mapper_predictions)")
         try:
@@ -158,7 +169,8 @@ class PredictionStore:
         self.rank = rank if "factor" in getattr(self._cls, "__dataclass_fields__", {}) else 0
         self._rank_raw = rank
         self.min_score = min_score
-        self._shards = shards
+        self._shards = [_check_shard_record(rec, path) for rec in shards]
+        self._verified: set[int] = set()
         self._index: dict[str, tuple[int, int]] = {}
         for pos in range(len(shards)):
             for row, fid in enumerate(self._load(pos)["frame_id"].tolist()):
@@ -166,10 +178,21 @@ class PredictionStore:
         self._cache: dict[int, dict[str, np.ndarray]] = {}
 
     def _load(self, pos: int) -> dict[str, np.ndarray]:
-        file = self.root / str(self._shards[pos]["file"])
+        """The arrays of shard `pos`; its sha256 is checked against the manifest the first
+        time (on the bytes that are then parsed, so what is checked is what is read)."""
+        name, expected = self._shards[pos]
+        file = self.root / name
         if not file.is_file():
             raise DataError(f"prediction shard {file} listed in the manifest is missing")
-        return load_npz(file)
+        raw = file.read_bytes()
+        if pos not in self._verified:
+            if hashlib.sha256(raw).hexdigest() != expected:
+                raise DataError(
+                    f"prediction shard {file} is corrupted (sha256 differs from the manifest); "
+                    "export the maps again"
+                )
+            self._verified.add(pos)
+        return load_npz_bytes(raw, file)
 
     def check_dataset(self, data: Dataset) -> None:
         """Raise `DataError` unless these predictions were exported from `data`."""
@@ -194,7 +217,7 @@ class PredictionStore:
             n = self.num_points
             if arrays["mean"].shape[2:] != (n, 2):
                 raise DataError(
-                    f"prediction shard {self._shards[pos]['file']} in {self.root} has means of "
+                    f"prediction shard {self._shards[pos][0]} in {self.root} has means of "
                     f"shape {arrays['mean'].shape}, expected (F, Q, {n}, 2)"
                 )
             try:
