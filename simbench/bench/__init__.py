@@ -31,7 +31,9 @@ def run_bench(*args: Any, **kwargs: Any):
 
 def _bench(args: argparse.Namespace) -> int:
     from simbench.bench.runner import run_bench as run
+    from simbench.cli_args import output_dir
 
+    output_dir(args.out, kind="bench output")
     tic = time.perf_counter()
     result = run(
         args.preset,
@@ -58,6 +60,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     from simbench.bench.presets import public_presets
     from simbench.bench.reference import REFERENCE_ROOT
     from simbench.bench.runner import DEFAULT_OUT
+    from simbench.cli_args import seed_type
     from simbench.executors import EXECUTORS
 
     p = sub.add_parser(
@@ -71,7 +74,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help=f"{' | '.join(public_presets())} (default %(default)s; docs/bench.md)",
     )
     p.add_argument("--out", default=DEFAULT_OUT, help="output directory (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="root seed (default %(default)s)")
+    p.add_argument("--seed", type=seed_type, default=0, help="root seed (default %(default)s)")
     p.add_argument(
         "--make-reference",
         action="store_true",

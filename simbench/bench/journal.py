@@ -68,7 +68,7 @@ class StageJournal:
         try:
             saved = json.loads(path.read_text())
             old_header, stages = saved["header"], saved["stages"]
-        except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError):
             raise DataError(
                 f"unreadable bench journal {path}; delete {root} to start over"
             ) from None

@@ -53,6 +53,7 @@ from simbench.bench.reference import (
 from simbench.config import to_dict
 from simbench.errors import ConfigError, DataError
 from simbench.executors import make_executor
+from simbench.io import check_writable_dir
 
 DEFAULT_OUT = "out/bench"
 
@@ -494,6 +495,8 @@ def run_bench(
     make_executor(executor, p.workers)  # an unknown name or a missing Ray fails here, first
     out = Path(out)
     reference_root = Path(reference_root)
+    if make_reference:  # the references are written last: a read-only root fails first
+        check_writable_dir(reference_root / p.name, "reference directory")
     # Planning checks the reference checkpoints before anything touches the disk.
     plan = BenchPlan(p, out, int(seed), device, make_reference, reference_root, progress, executor)
     with locked(out):

@@ -9,17 +9,26 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from simbench.cli_args import atomic_output, output_path, seed_type
+from simbench.cli_args import (
+    add_defaults_flag,
+    atomic_output,
+    int_at_least,
+    output_dir,
+    output_path,
+    seed_type,
+)
 from simbench.errors import ConfigError, DataError
 from simbench.executors import add_executor_args
-from simbench.scenario import DEFAULT_SCENARIO, load_scenario
+from simbench.scenario import DEFAULT_SCENARIO, load_scenario, resolve_scenario_path
 
 
 def _generate(args: argparse.Namespace) -> int:
     from simbench.data.generate import generate_dataset, import_plugins, with_overrides
 
+    output_dir(args.out, kind="dataset")
     import_plugins(args.plugin or ())  # before the scenario names their sources
-    scenario = with_overrides(load_scenario(args.scenario), scenes=args.scenes, seed=args.seed)
+    scenario = load_scenario(args.scenario, args.defaults)
+    scenario = with_overrides(scenario, scenes=args.scenes, seed=args.seed)
     scenario = _with_nuscenes_root(scenario, args.dataroot, args.version)
     report = generate_dataset(
         scenario,
@@ -29,6 +38,7 @@ def _generate(args: argparse.Namespace) -> int:
         progress=True,
         executor=args.executor,
         ray_address=args.ray_address,
+        scenario_dir=resolve_scenario_path(args.scenario).resolve().parent,
     )
     t = report.manifest["totals"]
     print(
@@ -149,9 +159,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="scenario TOML file or preset name (default %(default)s)",
     )
     p.add_argument("--out", required=True, help="dataset directory (created; resumed if partial)")
-    p.add_argument("--scenes", type=int, help="number of scenes (default: the scenario's)")
     p.add_argument(
-        "--workers", type=int, default=1, help="shards made at once (default %(default)s)"
+        "--scenes",
+        type=int_at_least(1, 10_000_000),
+        help="number of scenes (default: the scenario's)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int_at_least(1, 1024),
+        default=1,
+        help="shards made at once (default %(default)s)",
     )
     add_executor_args(p)
     p.add_argument("--seed", type=seed_type, help="root seed (default: the scenario's)")
@@ -162,6 +179,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="import MODULE in every process first (registers custom road sources etc.)",
     )
     p.add_argument("--dataroot", help="nuScenes scenarios: the dataset root (v1.0-* + maps/)")
+    add_defaults_flag(p, "--scenario")
     p.add_argument("--version", help="nuScenes scenarios: e.g. v1.0-mini or v1.0-trainval")
     p.set_defaults(func=_generate)
 
@@ -172,6 +190,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("plot", help="plot one keyframe: GT, observation, Σ_true draws, raster")
     p.add_argument("dir", help="dataset directory")
-    p.add_argument("--frame", type=int, default=0, help="keyframe index (default %(default)s)")
+    p.add_argument(
+        "--frame", type=int_at_least(0), default=0, help="keyframe index (default %(default)s)"
+    )
     p.add_argument("--out", required=True, help="output PNG")
     p.set_defaults(func=_plot)

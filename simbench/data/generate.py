@@ -127,6 +127,7 @@ def generate_dataset(
     progress: bool = True,
     executor: str = "local",
     ray_address: str | None = None,
+    scenario_dir: str | Path | None = None,
 ) -> GenerateReport:
     """Generate (or finish) the dataset of `scenario` in directory `out`.
 
@@ -137,6 +138,9 @@ def generate_dataset(
     progress: a tqdm bar on stderr.
     executor: "local" (process pool) or "ray" (Ray tasks; `ray_address` or ``$RAY_ADDRESS``,
         else a local Ray instance), see `simbench.executors`. The bytes do not depend on it.
+    scenario_dir: the scenario file's directory: the road's input files are recorded in the
+        manifest's config relative to it (and by sha256), so that a dataset moved with its
+        scenario and network resumes.
     Raises `InputFileError` if `out` cannot be written and `DataError` if it holds a dataset
     (complete or not) made from a different configuration or a worker died.
     """
@@ -152,7 +156,9 @@ def generate_dataset(
     import_plugins(plugins)
     pipeline = ScenePipeline(scenario)  # validates the whole scenario before touching disk
     inputs = pipeline.input_digests()
-    fp = fingerprint(pipeline.resolved_config(), scenario.seed, inputs)
+    relative_to = None if scenario_dir is None else Path(scenario_dir)
+    fp = fingerprint(pipeline.resolved_config(relative_to), scenario.seed, inputs)
+    existed = Path(out).exists()
     root = _prepare_dir(Path(out))
     with exclusive_dir(root, f"another `simbench generate` is writing to {root}"):
         _remove_stale_temp_files(root)
@@ -174,15 +180,22 @@ def generate_dataset(
             file=sys.stderr,
             disable=not progress,
         )
-        with bar:
-            try:
-                # Journaled as each shard lands, so a rerun after a kill keeps it.
-                for _, rec in runner.as_completed(run_shard_job, pending):
-                    journal.record(rec)
-                    done[rec.index] = rec
-                    bar.update(rec.counts["scenes"])
-            except ExecutorError as exc:
-                raise DataError(f"{exc}; rerun the same command to resume") from None
+        try:
+            with bar:
+                try:
+                    # Journaled as each shard lands, so a rerun after a kill keeps it.
+                    for _, rec in runner.as_completed(run_shard_job, pending):
+                        journal.record(rec)
+                        done[rec.index] = rec
+                        bar.update(rec.counts["scenes"])
+                except ExecutorError as exc:
+                    raise DataError(f"{exc}; rerun the same command to resume") from None
+        except BaseException:
+            if not done:  # nothing made, now or before: leave no journal (or new folder)
+                journal.remove()
+                if not existed and not any(root.iterdir()):
+                    root.rmdir()
+            raise
         records = [done[j.index] for j in jobs]
         manifest = build_manifest(fp["config"], scenario.seed, records, inputs)
         write_manifest(root, manifest)
@@ -191,7 +204,14 @@ def generate_dataset(
 
 
 def import_plugins(plugins: Sequence[str]) -> None:
+    """Import each module of `plugins` (absolute dotted names, e.g. ``mypkg.sources``)."""
     for name in plugins:
+        parts = name.split(".")
+        if not name or not all(part.isidentifier() for part in parts):
+            raise ConfigError(
+                f"--plugin {name!r} is not a module name; give an absolute dotted name such as "
+                "mypackage.sources"
+            )
         try:
             importlib.import_module(name)
         except ImportError as exc:

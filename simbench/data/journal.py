@@ -45,7 +45,7 @@ class Journal:
         lines = complete.splitlines()
         try:
             header = json.loads(lines[0])["fingerprint"]
-        except (IndexError, KeyError, TypeError, ValueError):
+        except (IndexError, KeyError, TypeError, ValueError, RecursionError):
             raise DataError(
                 f"unreadable generation journal {path}; delete it to start over"
             ) from None
@@ -60,7 +60,7 @@ class Journal:
         for line in lines[1:]:
             try:
                 rec = ShardRecord.from_json(json.loads(line))
-            except (ValueError, TypeError, AttributeError, DataError):
+            except (ValueError, TypeError, AttributeError, DataError, RecursionError):
                 continue  # damaged: that shard is made again
             records[rec.index] = rec
             kept.append(line)

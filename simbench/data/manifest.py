@@ -4,7 +4,6 @@ directory with a manifest holds a complete dataset."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,10 +15,17 @@ from simbench import __version__
 from simbench.data.keyframe import Keyframe
 from simbench.errors import DataError
 from simbench.io import atomic_write_json
+from simbench.io import read_json as read_json_value
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 COUNT_KEYS = ("scenes", "keyframes", "gt_elements", "observed", "false_positives", "agents")
+# Every key a manifest and its shard records may hold: an unknown one is a hand edit or the
+# manifest of a newer simbench, whose meaning this version cannot know.
+MANIFEST_KEYS = frozenset(
+    {"schema_version", "simbench_version", "root_seed", "config", "inputs", "totals", "shards"}
+)
+RECORD_KEYS = frozenset({"index", "file", "scenes", "sha256", "bytes", "counts"})
 
 
 def shard_name(index: int) -> str:
@@ -96,12 +102,37 @@ def fingerprint(
 
 def fingerprint_difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
     """The first differing fingerprint key (versions and seed before the config and the
-    input files' digests), or None."""
+    input files' digests), or None. An input file recorded with the same sha256 on both
+    sides is the same input wherever it lies: its path is not compared (a dataset moved with
+    its scenario and network, or recorded by an older simbench with an absolute path)."""
+    old, new = _same_inputs_same_paths(old, new)
     for key in ("schema_version", "simbench_version", "root_seed", "config", "inputs"):
         diff = first_difference(old.get(key), new.get(key), key)
         if diff is not None:
             return diff
     return None
+
+
+def _same_inputs_same_paths(
+    old: dict[str, Any], new: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`old` and `new` without the path params ("road.<source>.<param>" of `inputs`) whose
+    recorded sha256 is the same on both sides."""
+    old_inputs, new_inputs = old.get("inputs"), new.get("inputs")
+    if not isinstance(old_inputs, dict) or not isinstance(new_inputs, dict):
+        return old, new
+    same = [k for k, v in new_inputs.items() if old_inputs.get(k) == v]
+
+    def strip(fp: dict[str, Any]) -> dict[str, Any]:
+        config = fp.get("config")
+        road = config.get("road") if isinstance(config, dict) else None
+        params = road.get("params") if isinstance(road, dict) else None
+        if not isinstance(params, dict):
+            return fp
+        kept = {k: v for k, v in params.items() if f"road.{road.get('source')}.{k}" not in same}
+        return {**fp, "config": {**config, "road": {**road, "params": kept}}}
+
+    return (strip(old), strip(new)) if same else (old, new)
 
 
 def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
@@ -145,12 +176,9 @@ def write_manifest(root: Path, manifest: dict[str, Any]) -> None:
 
 
 def read_json(path: Path, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(f"no {what} at {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(f"cannot read {what} {path}: {exc}") from None
+    """The JSON object in `path` (`simbench.io.read_json`, which also refuses nesting too deep
+    to decode); anything else raises `DataError`."""
+    data = read_json_value(path, what)
     if not isinstance(data, dict):
         raise DataError(f"{what} {path} is not a JSON object")
     return data
@@ -180,6 +208,12 @@ def check_manifest(manifest: dict[str, Any], path: Path) -> None:
     """The manifest's content: types, non-negative counts, shards that tile the scenes, and
     totals equal to the sum over the shards. A hand-edited or damaged manifest that is still
     valid JSON raises `DataError` here instead of misreading the data later."""
+    unknown = sorted(set(manifest) - MANIFEST_KEYS)
+    if unknown:
+        raise DataError(
+            f"manifest {path} has an unknown key {unknown[0]!r}; allowed: "
+            f"{', '.join(sorted(MANIFEST_KEYS))}"
+        )
     config, seed, shards, totals = (
         manifest[k] for k in ("config", "root_seed", "shards", "totals")
     )
@@ -194,6 +228,11 @@ def check_manifest(manifest: dict[str, Any], path: Path) -> None:
     for d in shards:
         if not isinstance(d, dict):
             raise DataError(f"manifest {path}: shard record {d!r} is not an object")
+        counts = d.get("counts")
+        extra = sorted(set(d) - RECORD_KEYS)
+        extra += sorted(set(counts) - set(COUNT_KEYS)) if isinstance(counts, dict) else []
+        if extra:
+            raise DataError(f"manifest {path}: shard record has an unknown key {extra[0]!r}")
         records.append(ShardRecord.from_json(d))
     scene = 0
     for i, rec in enumerate(sorted(records, key=lambda r: r.index)):
@@ -210,6 +249,9 @@ def check_manifest(manifest: dict[str, Any], path: Path) -> None:
         scene = rec.scenes[1]
     expected = {k: sum(r.counts[k] for r in records) for k in COUNT_KEYS}
     expected["shards"] = len(records)
+    extra = sorted(set(totals) - set(expected))
+    if extra:
+        raise DataError(f"manifest {path}: totals has an unknown key {extra[0]!r}")
     for key, value in expected.items():
         got = totals.get(key)
         if got != value or isinstance(got, bool):

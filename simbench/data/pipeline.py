@@ -8,6 +8,7 @@ or on how many scenes the dataset has.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ from simbench.perception.corruptor import Corruptor
 from simbench.perception.raster import rasterize
 from simbench.roads.patch import PatchExtractor
 from simbench.roads.source import make_road_source
-from simbench.scenario import DatasetSection, Scenario
+from simbench.scenario import DatasetSection, Scenario, load_scenario
 from simbench.traffic.backend import make_traffic_backend
 from simbench.traffic.scene import Scene
 
@@ -91,10 +92,20 @@ class ScenePipeline:
         self.noise = from_dict(NoiseConfig, scenario.noise, "noise")
         self.timing = KeyframeTiming.of(scenario.dataset, SCENE_DT)
 
-    def resolved_config(self) -> dict[str, Any]:
-        """The scenario with every default filled in (road, traffic and noise tables too)."""
+    def resolved_config(self, relative_to: Path | None = None) -> dict[str, Any]:
+        """The scenario with every default filled in (road, traffic and noise tables too).
+
+        relative_to: the scenario file's directory; the road's input files (e.g. a SUMO net)
+        are then recorded relative to it, so that a dataset moved together with its scenario
+        and network keeps its fingerprint (their sha256 is recorded beside, `input_digests`).
+        """
         config = to_dict(self.scenario)
         config["road"]["params"] = to_dict(self.road_source.config)
+        if relative_to is not None:
+            params = config["road"]["params"]
+            for key, path in self.road_source.input_files().items():
+                if key in params and isinstance(params[key], str):
+                    params[key] = os.path.relpath(Path(path).resolve(), Path(relative_to).resolve())
         config["traffic"]["params"] = to_dict(self.backend.config)
         config["noise"] = to_dict(self.noise)
         return config
@@ -181,3 +192,16 @@ class ScenePipeline:
                 )
             )
         return out
+
+
+def check_scenario(scenario: Scenario) -> Scenario:
+    """`scenario`, once every table of it is validated (road and traffic params, the noise
+    model, keyframe timing) — what `ScenePipeline` checks — so that a command that reads only
+    a part of a scenario still refuses a scenario file that is wrong elsewhere."""
+    ScenePipeline(scenario)
+    return scenario
+
+
+def load_checked_scenario(name_or_path: str | Path, allow_empty: bool = False) -> Scenario:
+    """`simbench.scenario.load_scenario`, then `check_scenario`."""
+    return check_scenario(load_scenario(name_or_path, allow_empty))

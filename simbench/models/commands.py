@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from simbench.cli_args import (
+    add_defaults_flag,
     add_seed,
+    add_trust_unverified,
     float_in,
     int_at_least,
     output_dir,
@@ -71,8 +73,8 @@ def _train(args: argparse.Namespace) -> int:
     from simbench.train.distributed import current_launch
     from simbench.train.mapper import train_mapper
 
-    config = load_mapper_config(args.config)
-    output_dir(args.out)
+    output_dir(args.out, kind="mapper run")
+    config = load_mapper_config(args.config, args.defaults)
     summary = train_mapper(
         config,
         _split_list(args.data, "--data"),
@@ -92,7 +94,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from simbench.models.mapper.evaluate import evaluate_mapper
 
-    model, config, _ = _load_run(args.run, args.device)
+    model, config, _ = _load_run(args.run, args.device, args.trust_unverified)
     dataset = _dataset(args.data)
     _check_bev(args.run, config, dataset)
     report = evaluate_mapper(
@@ -138,10 +140,13 @@ def _print_report(report: dict) -> None:
 def _export(args: argparse.Namespace) -> int:
     from simbench.models.mapper.export import export_predictions
 
-    output_dir(args.out)
-    model, config, meta = _load_run(args.run, args.device)
+    out = output_dir(args.out, kind="mapper export")
+    if out.exists() and any(out.iterdir()):
+        raise InputFileError(f"output directory {out} is not empty; choose a new --out")
+    model, config, meta = _load_run(args.run, args.device, args.trust_unverified)
     dataset = _dataset(args.data)
     _check_bev(args.run, config, dataset)
+    dataset.verify()  # a damaged shard is refused before the output directory is made
     info = {"run": str(args.run), "step": meta.get("step"), "sha256": meta.get("sha256")}
     manifest = export_predictions(model, dataset, args.out, info, args.batch_size, args.device)
     print(
@@ -158,7 +163,7 @@ def _plot(args: argparse.Namespace) -> int:
     if not 0 <= args.frame < len(dataset):
         raise ConfigError(f"--frame {args.frame} is out of range; the dataset has {len(dataset)}")
     out = output_path(args.out, ".png")
-    loaded = [(r, *_load_run(r)[:2]) for r in args.runs]
+    loaded = [(r, *_load_run(r, "cpu", args.trust_unverified)[:2]) for r in args.runs]
     for run, _, config in loaded:
         _check_bev(run, config, dataset)
     runs = [(Path(r).name, model) for r, model, _ in loaded]
@@ -167,13 +172,13 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_run(run: str, device: str = "cpu") -> tuple[Any, Any, dict]:
+def _load_run(run: str, device: str = "cpu", trust: bool = False) -> tuple[Any, Any, dict]:
     """`load_mapper_run`, with a run whose model.json is valid JSON of the wrong shape (a list,
     keys missing) reported as damaged instead of failing inside the loader."""
     from simbench.models.mapper.run import load_mapper_run
 
     try:
-        return load_mapper_run(run, device)
+        return load_mapper_run(run, device, trust)
     except (KeyError, TypeError, AttributeError, IndexError) as exc:
         raise DataError(
             f"run {run} is damaged ({type(exc).__name__}: {exc}); its model.json or "
@@ -203,12 +208,15 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--data", required=True, help="dataset directories DIR[,DIR2...]")
         p.add_argument("--mix", help="sampling weights W1,W2,... one per --data directory")
         p.add_argument("--out", required=True, help="run directory")
-        p.add_argument("--epochs", type=int_at_least(1), help="override train.epochs")
+        p.add_argument(
+            "--epochs", type=int_at_least(1, 100_000), help="override train.epochs (1-100000)"
+        )
         p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
         p.add_argument(
             "--device", type=torch_device, default="cpu", help="torch device (default %(default)s)"
         )
         p.add_argument("--quiet", action="store_true", help="no progress bar")
+        add_defaults_flag(p, "--config")
         add_seed(p)
         p.set_defaults(func=_train)
 
@@ -229,6 +237,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
             help="leave out the observation's reference rows (the sensor as a mapper)",
         )
         p.add_argument("--device", type=torch_device, default="cpu")
+        add_trust_unverified(p)
         add_seed(p)
         p.set_defaults(func=_eval)
 
@@ -240,6 +249,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--out", required=True, help="new prediction directory")
         p.add_argument("--batch-size", type=int_at_least(1, 4096), default=8)
         p.add_argument("--device", type=torch_device, default="cpu")
+        add_trust_unverified(p)
         p.set_defaults(func=_export)
 
     plot = command_group(sub, "plot", "plot model outputs")
@@ -263,6 +273,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--threshold", type=float_in(0.0, 1.0), default=0.3, help="score threshold in [0, 1]"
     )
+    add_trust_unverified(parser)
     add_seed(parser)
     parser.set_defaults(func=_plot)
 

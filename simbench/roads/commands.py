@@ -12,6 +12,7 @@ import numpy as np
 import shapely
 
 from simbench.cli_args import (
+    add_defaults_flag,
     add_seed,
     atomic_output,
     output_dir,
@@ -19,10 +20,10 @@ from simbench.cli_args import (
     params_from_args,
     parse_pose,
 )
+from simbench.data.pipeline import load_checked_scenario
 from simbench.errors import ConfigError
 from simbench.roads.patch import BevRange
 from simbench.roads.source import RoadBuild, make_road_source
-from simbench.scenario import load_scenario
 
 DEFAULT_CROP_RADIUS_M = 50.0
 
@@ -35,14 +36,15 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--net", help="sumo: an existing .net.xml file")
     p.add_argument("--env", help="highway: a highway-env id, e.g. roundabout-v0")
     p.add_argument("--workdir", help="keep intermediate files (SUMO networks) here")
+    add_defaults_flag(p, "--scenario")
     add_seed(p)
 
 
 def build_from_args(args: argparse.Namespace, workdir: Path) -> RoadBuild:
     """Resolve the road source and its options from the command line, then build."""
     source, params = "procedural", {}
-    if args.scenario:
-        scenario = load_scenario(args.scenario)
+    if args.scenario is not None:
+        scenario = load_checked_scenario(args.scenario, args.defaults)
         source, params = scenario.road.source, dict(scenario.road.params)
     if args.source:
         source = args.source
@@ -64,7 +66,7 @@ def build_from_args(args: argparse.Namespace, workdir: Path) -> RoadBuild:
 
 
 def _with_workdir(args: argparse.Namespace, fn):
-    if args.workdir:
+    if args.workdir is not None:
         wd = output_dir(args.workdir)
         wd.mkdir(parents=True, exist_ok=True)
         return fn(wd)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from simbench.cli_args import output_dir, output_path, params_from_args
+from simbench.data.pipeline import load_checked_scenario
 from simbench.roads.commands import _add_source_args, build_from_args
-from simbench.scenario import load_scenario
 from simbench.traffic.backend import make_traffic_backend
 from simbench.traffic.scene import Scene
 
@@ -34,8 +34,8 @@ def scene_summary(scene: Scene) -> dict:
 def _simulate(args: argparse.Namespace) -> int:
     out = output_path(args.out)
     backend, params = "sumo", {}
-    if args.scenario:
-        scenario = load_scenario(args.scenario)
+    if args.scenario is not None:
+        scenario = load_checked_scenario(args.scenario, args.defaults)
         backend, params = scenario.traffic.backend, dict(scenario.traffic.params)
     if args.backend:
         backend = args.backend
@@ -52,7 +52,7 @@ def _simulate(args: argparse.Namespace) -> int:
         print(json.dumps({"scene": str(out), **scene_summary(scene)}, sort_keys=True))
         return 0
 
-    if args.workdir:
+    if args.workdir is not None:
         wd = output_dir(args.workdir)
         wd.mkdir(parents=True, exist_ok=True)
         return run(wd)

@@ -22,8 +22,8 @@ elements of the whole batch; rank 0 alone writes the run directory.
 
 from __future__ import annotations
 
-import json
 import math
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,11 +33,12 @@ from typing import Any
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from simbench.config import to_dict
+from simbench.config import check_range, to_dict
 from simbench.errors import ConfigError, DataError, InputFileError
-from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.io import atomic_write_bytes, atomic_write_json, read_json
 from simbench.models.checkpoint import (
     latest_checkpoint,
+    list_checkpoints,
     save_checkpoint,
     sha256_bytes,
     tensors_to_bytes,
@@ -52,6 +53,7 @@ from simbench.train.logging import RunLogger
 from simbench.train.schedules import epoch_order, kappa_at, lr_at
 
 RUN_FILE = "run.json"
+MAX_EPOCHS = 100_000  # as train.epochs: more is a typo, not a plan
 # Query embeddings and reference points are not weight-decayed (as DETR's query embeddings).
 _NO_DECAY = frozenset({"inst_content", "pt_content", "inst_ref", "pt_ref"})
 LOG_COLUMNS = (
@@ -169,14 +171,16 @@ def train_mapper(
     """
     out = Path(out)
     if epochs is not None:
-        if epochs < 1:
-            raise ConfigError(f"--epochs must be >= 1, got {epochs}")
+        check_range("--epochs", epochs, 1, MAX_EPOCHS)
     launch = current_launch()
     check_divisible(config.train.batch_size, launch, "train.batch_size")
+    check_distinct_datasets(data)
     datasets = open_datasets(data)
     config = follow_raster_channels(
         config, [d.dataset.raster_channels for d in datasets], [f"dataset {d}" for d in data]
     )
+    check_training_data(config, [d.dataset for d in datasets])
+    build_mapper(config.model, int(seed))  # the head's own checks (e.g. rank) before any write
     spec = RunSpec(
         config=config,
         data=tuple(str(Path(d)) for d in data),
@@ -188,6 +192,41 @@ def train_mapper(
         return _train(spec, datasets, out, resume, ctx, progress)
 
 
+def check_distinct_datasets(data: Sequence[str | Path]) -> None:
+    """Refuse a dataset given twice (also by another spelling of its path): it would be
+    weighted twice, silently."""
+    seen: dict[Path, str] = {}
+    for d in data:
+        key = Path(d).resolve()
+        if key in seen:
+            raise ConfigError(
+                f"--data lists the dataset {d} twice (also as {seen[key]}); give each once "
+                "and weight them with --mix"
+            )
+        seen[key] = str(d)
+
+
+def check_training_data(config: MapperConfig, datasets: Sequence[Any]) -> None:
+    """The datasets agree with the mapper and with each other: the BEV range of
+    ``model.bev`` (a mapper predicts in the metric frame it was trained in; eval and export
+    refuse another), N = ``model.num_points``, and every shard's sha256 (checked once here,
+    before anything is written)."""
+    m = config.model
+    for ds in datasets:
+        if ds.bev != m.bev:
+            raise ConfigError(
+                f"dataset {ds.root} has the BEV range {ds.bev} but the mapper's model.bev is "
+                f"{m.bev}; set model.bev to the data's range or use data of the mapper's range"
+            )
+        if ds.num_points != m.num_points:
+            raise ConfigError(
+                f"dataset {ds.root} has N = {ds.num_points} points per element but the mapper "
+                f"predicts model.num_points = {m.num_points}"
+            )
+    for ds in datasets:
+        ds.verify()
+
+
 def _train(
     spec: RunSpec,
     datasets: list[Any],
@@ -196,7 +235,6 @@ def _train(
     ctx: DistContext,
     progress: bool,
 ) -> dict[str, Any]:
-    config = spec.config
     ckpt = None
     rewrite_run = False
     if resume:
@@ -208,15 +246,47 @@ def _train(
         raise InputFileError(
             f"run directory {out} is not empty; pass --resume to continue it or choose a new --out"
         )
-    ctx.barrier()  # every rank has checked the run directory before rank 0 writes to it
-    if ctx.is_main and (rewrite_run or not resume):
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / RUN_FILE, spec.to_json())
-
     sizes = [len(d) for d in datasets]
     if min(sizes) == 0:
         empty = spec.data[sizes.index(0)]
         raise DataError(f"dataset {empty} has no keyframes")
+    created = not out.exists()
+    ctx.barrier()  # every rank has checked the run directory before rank 0 writes to it
+    if ctx.is_main and (rewrite_run or not resume):
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / RUN_FILE, spec.to_json())
+    try:
+        return _fit(spec, datasets, sizes, out, ckpt, ctx, progress)
+    except BaseException:
+        if ctx.is_main and not resume:
+            _remove_unstarted_run(out, created)
+        raise
+
+
+def _remove_unstarted_run(out: Path, created: bool) -> None:
+    """Remove what a fresh run that failed before its first checkpoint wrote (run.json, the
+    logs), so that the corrected command is not refused as "not empty"; a run with a
+    checkpoint is kept for --resume."""
+    if list_checkpoints(out / "checkpoints"):
+        return
+    for name in (RUN_FILE, "log.csv"):
+        (out / name).unlink(missing_ok=True)
+    for name in ("tensorboard", "checkpoints"):
+        shutil.rmtree(out / name, ignore_errors=True)
+    if created and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+
+
+def _fit(
+    spec: RunSpec,
+    datasets: list[Any],
+    sizes: list[int],
+    out: Path,
+    ckpt: Any,
+    ctx: DistContext,
+    progress: bool,
+) -> dict[str, Any]:
+    config = spec.config
     concat = ConcatDataset(datasets)
     t = config.train
     frames = t.frames_per_epoch or sum(sizes)
@@ -274,10 +344,9 @@ def _train(
 def _check_resumable(out: Path, spec: RunSpec) -> bool:
     """Raise unless `spec` may continue the run in `out`; True when run.json needs rewriting
     (only the number of epochs changed)."""
-    try:
-        saved = json.loads((out / RUN_FILE).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DataError(f"{out / RUN_FILE} is corrupted: {exc}") from None
+    saved = read_json(out / RUN_FILE, "run record")
+    if not isinstance(saved, dict):
+        raise DataError(f"{out / RUN_FILE} is corrupted: not a JSON object")
     now = spec.to_json()
     for key in ("config", "data", "mix", "seed"):
         if saved.get(key) != now[key]:
@@ -414,7 +483,10 @@ def write_final(model: Mapper, spec: RunSpec, out: Path, step: int) -> None:
 
 
 __all__ = [
+    "MAX_EPOCHS",
     "RunSpec",
+    "check_distinct_datasets",
+    "check_training_data",
     "clip_gradients",
     "mapper_proposals",
     "open_datasets",

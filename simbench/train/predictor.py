@@ -14,7 +14,6 @@ agents of the whole batch; rank 0 alone writes the run directory.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -25,8 +24,8 @@ import numpy as np
 import torch
 
 from simbench.config import to_dict
-from simbench.errors import ConfigError, DataError
-from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.io import atomic_write_bytes, atomic_write_json, read_json
 from simbench.metrics.forecast import ForecastMetrics, constant_velocity_forecast
 from simbench.models.checkpoint import (
     latest_checkpoint,
@@ -131,18 +130,20 @@ def train_predictor(
     ds = predictor_dataset(cfg, data, maps)
     record = _run_record(cfg, ds, maps)
     config_path = out / "config.json"
+    if not config_path.exists() and out.is_dir() and any(out.iterdir()):
+        raise InputFileError(
+            f"run directory {out} is not empty and holds no predictor run (no config.json); "
+            "choose a new --out"
+        )
     if config_path.exists():
-        try:
-            old = json.loads(config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"run config {config_path} is corrupted: {exc}") from None
+        old = read_json(config_path, "run config")
         if old != record:
             raise ConfigError(
                 f"run {out} was started with another config/data/maps; use a new --out"
             )
         summary_path = out / "train_summary.json"
         if (out / "model.safetensors").is_file() and summary_path.is_file():
-            return json.loads(summary_path.read_text())  # already finished
+            return read_json(summary_path, "training summary")  # already finished
     with distributed(torch.device("cpu"), launch) as ctx:
         return _train(cfg, ds, record, out, ctx, progress, on_epoch)
 

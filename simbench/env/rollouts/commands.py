@@ -10,8 +10,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from simbench.cli_args import output_path, params_from_args, seed_type
+from simbench.cli_args import (
+    add_defaults_flag,
+    add_trust_unverified,
+    output_path,
+    params_from_args,
+    seed_type,
+)
 from simbench.config import check_range
+from simbench.data.pipeline import load_checked_scenario
 from simbench.env.rollouts.journal import RolloutJournal, journal_path, rollout_fingerprint
 from simbench.env.rollouts.rollout import (
     DEFAULT_VARIANTS,
@@ -29,7 +36,6 @@ from simbench.errors import ConfigError
 from simbench.executors import add_executor_args
 from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.planning import DEFAULT_PLANNER
-from simbench.scenario import load_scenario
 
 ENV_IDS = {"sumo": "simbench/ClosedLoop-SUMO-v0", "highway": "simbench/ClosedLoop-Highway-v0"}
 
@@ -38,9 +44,10 @@ def _rollout(args: argparse.Namespace) -> int:
     check_range("--episodes", args.episodes, 1, 10_000_000)
     check_range("--workers", args.workers, 1, 1024)
     check_range("--episode-s", args.episode_s, 0.1, 3600.0)
-    out = output_path(args.out) if args.out else None  # before the episodes run
-    csv_out = output_path(args.csv, ".csv") if args.csv else None
-    load_scenario(args.scenario)  # a bad scenario fails here, not in every worker
+    out = output_path(args.out) if args.out is not None else None  # before the episodes run
+    csv_out = output_path(args.csv, ".csv") if args.csv is not None else None
+    # The whole scenario is checked here, not in every worker; an empty file needs --defaults.
+    load_checked_scenario(args.scenario, args.defaults)
     sources = args.map_source or list(DEFAULT_VARIANTS)
     if len(set(sources)) != len(sources):
         raise ConfigError(f"--map-source values repeat: {sources}")
@@ -48,6 +55,7 @@ def _rollout(args: argparse.Namespace) -> int:
         "scenario": args.scenario,
         "episode_s": args.episode_s,
         **forecaster_config(args.predictor),
+        **({"trust_unverified": True} if args.trust_unverified else {}),
         **params_from_args(args.param),
     }
     spec = RolloutSpec(
@@ -165,4 +173,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "and variant), for pandas/polars",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_trust_unverified(p)
+    add_defaults_flag(p, "--scenario")
     p.set_defaults(func=_rollout)

@@ -87,7 +87,7 @@ class RolloutJournal:
         lines = path.read_bytes().split(b"\n")
         try:
             header = json.loads(lines[0])["fingerprint"]
-        except (IndexError, KeyError, TypeError, ValueError):
+        except (IndexError, KeyError, TypeError, ValueError, RecursionError):
             raise ConfigError(
                 f"unreadable rollout journal {path}; delete it to start over"
             ) from None
@@ -105,7 +105,7 @@ class RolloutJournal:
                 episode, rows = int(entry["episode"]), entry["rows"]
                 if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
                     raise TypeError("rows")
-            except (ValueError, TypeError, KeyError):
+            except (ValueError, TypeError, KeyError, RecursionError):
                 continue  # torn (killed mid-write) or damaged: that episode runs again
             done[episode] = rows
             kept.append(line)

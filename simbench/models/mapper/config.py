@@ -261,9 +261,10 @@ def mapper_config_from_dict(data: dict[str, Any]) -> MapperConfig:
     return from_dict(MapperConfig, data)
 
 
-def load_mapper_config(path: str | Path) -> MapperConfig:
-    """Load and validate a mapper TOML config (e.g. ``models/mapper-lrpd.toml``)."""
-    return mapper_config_from_dict(load_toml(path))
+def load_mapper_config(path: str | Path, allow_empty: bool = False) -> MapperConfig:
+    """Load and validate a mapper TOML config (e.g. ``models/mapper-lrpd.toml``); an empty
+    file is an error unless `allow_empty` (then it means every default)."""
+    return mapper_config_from_dict(load_toml(path, allow_empty))
 
 
 __all__ = [

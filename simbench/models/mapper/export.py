@@ -52,11 +52,37 @@ def export_predictions(
     batch_size: int = 8,
     device: str = "cpu",
 ) -> dict[str, Any]:
-    """Write predictions for every keyframe of `dataset` to `out`; returns the manifest."""
+    """Write predictions for every keyframe of `dataset` to `out`; returns the manifest.
+
+    `out` must be new or empty. An export that fails part way (a damaged dataset shard, an
+    interrupt) removes what it wrote, the directories it made included, so no half export or
+    empty folder is left behind.
+    """
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise InputFileError(f"output directory {out} is not empty; choose a new --out")
+    made = [p for p in (out, *out.parents) if not p.exists()]
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _export(model, dataset, out, run_info, batch_size, device)
+    except BaseException:
+        for path in out.iterdir():
+            if path.is_file():
+                path.unlink()
+        for path in made:  # innermost first
+            if path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
+        raise
+
+
+def _export(
+    model: Mapper,
+    dataset: Dataset,
+    out: Path,
+    run_info: dict[str, Any],
+    batch_size: int,
+    device: str,
+) -> dict[str, Any]:
     cfg = model.cfg
     kappa = 1.0
     records = []
