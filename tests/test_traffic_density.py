@@ -122,7 +122,7 @@ def test_the_traffic_metric_counts_agents_in_the_patch_and_warns_once_when_alone
         for k in range(steps + 50):
             assert metric.update(_frame(0.2 + 0.1 * k, 45.0))["agents_in_patch"] == 0.0
     assert [str(w.message) for w in caught if w.category is RuntimeWarning] == [
-        TrafficNearby.MESSAGE.format(ALONE_WARN_S)
+        TrafficNearby.MESSAGE.format(ALONE_WARN_S, TrafficNearby.ADVICE)
     ]
     summary = metric.summary()
     assert summary["alone_max_s"] == pytest.approx(0.1 * (steps + 50))

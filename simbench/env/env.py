@@ -43,7 +43,8 @@ import numpy as np
 
 from simbench.config import from_dict, to_dict
 from simbench.data.map_estimate import MapEstimate
-from simbench.env.backends.base import DT, Frame, SimulatorError, make_backend
+from simbench.data.pipeline import check_scenario
+from simbench.env.backends.base import DT, Frame, SimulatorError, make_backend, scenario_traffic
 from simbench.env.backends.roads import cached_build
 from simbench.env.backends.route import Route, RouteGraph
 from simbench.env.backends.signals import CrossingWatch, NetworkLinks, observe_signals
@@ -65,6 +66,7 @@ from simbench.geometry import ego_to_world, rotation, wrap_angle
 from simbench.metrics.road_context import LaneMatch, RoadContext
 from simbench.metrics.safety.base import ForecastRecord, SafetyFrame
 from simbench.metrics.safety.scorer import EpisodeScorer
+from simbench.metrics.safety.traffic import TrafficNearby
 from simbench.perception.config import NoiseConfig
 from simbench.perception.corruptor import Corruptor
 from simbench.roads.patch import PatchExtractor
@@ -92,10 +94,15 @@ class ClosedLoopEnv(gym.Env):
         if render_mode is not None:
             raise ConfigError(f"the closed-loop env does not render (render_mode={render_mode!r})")
         self.config = cfg = self.resolve_config(config)
-        scenario = load_scenario(cfg.scenario)
+        # The whole scenario is checked, also the tables the env does not read. An empty file
+        # is the default scenario here: `simbench rollout` refuses one without --defaults.
+        scenario = check_scenario(load_scenario(cfg.scenario, allow_empty=True))
         road_source = cfg.road_source or scenario.road.source
         road_params = cfg.road_params if cfg.road_source else scenario.road.params
-        self._backend = make_backend(cfg.backend, cfg.traffic)
+        traffic = scenario_traffic(
+            cfg.backend, scenario.traffic.backend, scenario.traffic.params, cfg.traffic
+        )
+        self._backend = make_backend(cfg.backend, traffic)
         if road_source not in self._backend.road_sources:
             raise ConfigError(
                 f"backend {cfg.backend!r} runs on road sources "
@@ -122,6 +129,10 @@ class ClosedLoopEnv(gym.Env):
         self._corruptor = Corruptor(self.noise, self.num_points, self.bev)
         self._history = TrackHistory(cfg.history_steps + 1)
         self._scorer = EpisodeScorer()
+        advice = self._backend.demand_advice()
+        for metric in self._scorer.metrics:  # the sparse-traffic warning says what is set
+            if isinstance(metric, TrafficNearby) and advice:
+                metric.advice = advice
         self._build: RoadBuild | None = None
         self._links: NetworkLinks | None = None
         self._road: RoadContext | None = None

@@ -23,4 +23,31 @@ def in_patch(ego_box: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return (np.abs(x) <= PATCH_HALF_LENGTH_M) & (np.abs(y) <= PATCH_HALF_WIDTH_M)
 
 
-__all__ = ["ALONE_WARN_S", "PATCH_HALF_LENGTH_M", "PATCH_HALF_WIDTH_M", "in_patch"]
+def demand_setting(prefix: str, insertion_rate: float | None, density: float | None) -> str:
+    """The demand that is set, as ``<prefix>.<key> = <value>`` (density wins: it replaces the
+    rate when given)."""
+    if density is not None:
+        return f"{prefix}.vehicles_per_lane_km = {density:g}"
+    return f"{prefix}.insertion_rate = {0.0 if insertion_rate is None else insertion_rate:g}"
+
+
+def demand_advice(prefix: str, insertion_rate: float | None, density: float | None) -> str:
+    """What to change for denser traffic, given what is set now (messages that advise setting
+    a key already set, or lowering one not used, send users in circles)."""
+    now = demand_setting(prefix, insertion_rate, density)
+    if density is not None:
+        return f"{now} is set; raise it for denser traffic"
+    return (
+        f"{now} is a rate per network, which thins out on a large one; set "
+        f"{prefix}.vehicles_per_lane_km for traffic that scales with the network"
+    )
+
+
+__all__ = [
+    "ALONE_WARN_S",
+    "PATCH_HALF_LENGTH_M",
+    "PATCH_HALF_WIDTH_M",
+    "demand_advice",
+    "demand_setting",
+    "in_patch",
+]

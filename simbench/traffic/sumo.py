@@ -37,7 +37,7 @@ from simbench.errors import ConfigError, InputFileError, MissingDependencyError,
 from simbench.geometry import wrap_angle
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
-from simbench.traffic.density import ALONE_WARN_S, in_patch
+from simbench.traffic.density import ALONE_WARN_S, demand_advice, demand_setting, in_patch
 from simbench.traffic.scene import AgentType, Scene, Tracks
 from simbench.traffic.sumo_demand import (
     LONG_TRIP_LEAD_S,
@@ -182,9 +182,10 @@ class SumoTrafficBackend(TrafficBackend):
             ls.close()
         tracks = recorder.tracks()
         if tracks.num_agents == 0:
+            now = demand_setting("traffic.sumo", c.insertion_rate, c.vehicles_per_lane_km)
             raise ConfigError(
-                "SUMO simulated no vehicles in the recorded window; raise "
-                "traffic.sumo.insertion_rate or traffic.sumo.warmup_s"
+                f"SUMO simulated no vehicles in the recorded window; raise {now} or "
+                f"traffic.sumo.warmup_s = {c.warmup_s:g}"
             )
         metadata = {
             "backend": "sumo",
@@ -201,7 +202,8 @@ class SumoTrafficBackend(TrafficBackend):
         if c.vehicles_per_lane_km is not None:  # only then: scenes of rate demand keep their bytes
             metadata["vehicles_per_lane_km"] = c.vehicles_per_lane_km
         scene = Scene(build.road_map, tracks, choose_ego(tracks), metadata)
-        warn_if_alone(alone_s(tracks, scene.ego_index))
+        advice = demand_advice("traffic.sumo", c.insertion_rate, c.vehicles_per_lane_km)
+        warn_if_alone(alone_s(tracks, scene.ego_index), advice)
         return scene
 
 
@@ -233,8 +235,7 @@ def _add_demand(
 
 _ALONE_MESSAGE = (
     "the ego's 60 m x 30 m patch held no other vehicle for {:g} s or more: the traffic is "
-    "too sparse for this network (a rate per network thins out on a large one); set "
-    "traffic.sumo.vehicles_per_lane_km for traffic that scales with the network"
+    "too sparse for this network; {}"
 )
 
 
@@ -254,11 +255,13 @@ def alone_s(tracks: Tracks, ego: int) -> float:
     return longest * tracks.dt
 
 
-def warn_if_alone(seconds: float) -> None:
-    """Warn (once per process: the message is constant) when the ego was alone for at least
-    `ALONE_WARN_S`."""
+def warn_if_alone(seconds: float, advice: str = "") -> None:
+    """Warn (once per process and `advice`: the message is otherwise constant) when the ego
+    was alone for at least `ALONE_WARN_S`; `advice` says what is set and what to change
+    (`simbench.traffic.density.demand_advice`)."""
     if seconds >= ALONE_WARN_S:
-        warnings.warn(_ALONE_MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
+        advice = advice or "set traffic.sumo.vehicles_per_lane_km for denser traffic"
+        warnings.warn(_ALONE_MESSAGE.format(ALONE_WARN_S, advice), RuntimeWarning, stacklevel=2)
 
 
 class _Recorder:

@@ -9,8 +9,10 @@ once against a `SumoConnection` and the interface is a config value:
 - ``traci``: SUMO runs as a child process (the ``sumo`` binary of the `eclipse-sumo` package)
   and is driven over a local socket; slower per call, any number per process, and a crash of
   SUMO is a `SumoCrashed` (a `FatalTraCIError`) in this process, after which a new connection
-  starts a fresh SUMO. Every socket call has a timeout (`TRACI_TIMEOUT_S`), so a hung SUMO is
-  an error too, not a hang; `close` kills a child that does not exit in time.
+  starts a fresh SUMO. Every socket call has a timeout (`TRACI_TIMEOUT_S` unless the caller
+  gives one: the env's ``traffic.traci_timeout_s``), so a hung SUMO is an error too, not a
+  hang; `close` kills a child that does not exit in time, and a stopped one (SIGSTOP, a
+  debugger) at once.
 """
 
 from __future__ import annotations
@@ -27,8 +29,10 @@ from typing import Any
 from simbench.errors import ConfigError, MissingDependencyError, SimbenchError
 
 SUMO_INTERFACES = ("libsumo", "traci")
-# Seconds a TraCI call may wait for SUMO (one step of a large network takes milliseconds).
-TRACI_TIMEOUT_S = 60.0
+# Seconds a TraCI call may wait for SUMO (one step of a large network takes milliseconds, the
+# slowest seen, LuSTMotorway's, about 2 s): how long a hung child goes unnoticed.
+TRACI_TIMEOUT_S = 30.0
+MAX_TRACI_TIMEOUT_S = 3600.0
 # Seconds `close` waits for the SUMO child to exit before killing it.
 TRACI_EXIT_S = 10.0
 # Seconds the SUMO child may take to load the network and accept the connection.
@@ -108,7 +112,7 @@ class LibsumoConnection(SumoConnection):
 class TraciConnection(SumoConnection):
     interface = "traci"
 
-    def __init__(self, cmd: list[str]) -> None:
+    def __init__(self, cmd: list[str], timeout_s: float = TRACI_TIMEOUT_S) -> None:
         try:
             import traci
             import traci.constants
@@ -122,7 +126,8 @@ class TraciConnection(SumoConnection):
         self._process: subprocess.Popen[bytes] | None = None
         self._conn = _launch([sumo_binary(), *cmd[1:]])
         self._process = self._conn._process
-        self._conn._socket.settimeout(TRACI_TIMEOUT_S)  # traci sets none
+        self.timeout_s = timeout_s
+        self._conn._socket.settimeout(timeout_s)  # traci sets none
         self.vehicle, self.lane, self.route = self._conn.vehicle, self._conn.lane, self._conn.route
         self.simulation, self.trafficlight = self._conn.simulation, self._conn.trafficlight
 
@@ -147,6 +152,8 @@ class TraciConnection(SumoConnection):
             pass  # SUMO already gone (crashed or killed): nothing to say goodbye to
         finally:
             _forget(self._conn)
+        if _stopped(process.pid):  # it cannot exit by itself: no point in waiting
+            process.kill()
         try:
             process.wait(TRACI_EXIT_S)
         except subprocess.TimeoutExpired:
@@ -210,6 +217,16 @@ def _launch(cmd: list[str]) -> Any:
     raise SumoStartError(f"no free port for TraCI after {_PORT_TRIES} tries ({message})")
 
 
+def _stopped(pid: int) -> bool:
+    """Whether process `pid` is stopped (state T or t in /proc; False where there is none)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    state = stat.rsplit(")", 1)[-1].split()[:1]  # the name in parentheses may hold spaces
+    return state in (["T"], ["t"])
+
+
 def _error_line(err: Any, returncode: int) -> str:
     """SUMO's first error line in file `err`, else a description of its exit status."""
     err.seek(0)
@@ -244,10 +261,15 @@ def _forget(conn: Any) -> None:
         del connection._connections[label]
 
 
-def start_sumo(interface: str, cmd: list[str]) -> SumoConnection:
-    """Start SUMO with command line `cmd` (``["sumo", options...]``) through `interface`."""
+def start_sumo(
+    interface: str, cmd: list[str], timeout_s: float = TRACI_TIMEOUT_S
+) -> SumoConnection:
+    """Start SUMO with command line `cmd` (``["sumo", options...]``) through `interface`;
+    `timeout_s`: seconds a TraCI call may wait for the child (libsumo has no child)."""
     check_interface("interface", interface)
-    return LibsumoConnection(cmd) if interface == "libsumo" else TraciConnection(cmd)
+    if interface == "libsumo":
+        return LibsumoConnection(cmd)
+    return TraciConnection(cmd, timeout_s)
 
 
 def libsumo_module() -> Any:
@@ -275,6 +297,7 @@ def sumo_binary() -> str:
 
 
 __all__ = [
+    "MAX_TRACI_TIMEOUT_S",
     "SUMO_INTERFACES",
     "TRACI_TIMEOUT_S",
     "LibsumoConnection",

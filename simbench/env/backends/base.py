@@ -10,6 +10,7 @@ imports the built-in ones.
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -99,8 +100,36 @@ class SimBackend(ABC):
     def close(self) -> None:
         """Release the simulator (idempotent)."""
 
+    def demand_advice(self) -> str | None:
+        """What to change for denser traffic, saying what is set now (the sparse-traffic
+        warning's advice); None where the backend has no such knob."""
+        return None
+
 
 ENV_BACKENDS: Registry[type[SimBackend]] = Registry("env backend")
+
+
+# Keys of a scenario's [traffic.<backend>] table the env does not take: the recorded window
+# and the warm-up of a dataset's scenes (the env has episode_s and a warm-up of its own).
+SCENE_ONLY_KEYS = frozenset({"duration_s", "warmup_s"})
+DEMAND_KEYS = ("insertion_rate", "vehicles_per_lane_km")
+
+
+def scenario_traffic(
+    name: str, scenario_backend: str, scenario_params: dict[str, Any], own: dict[str, Any]
+) -> dict[str, Any]:
+    """The `traffic` table of env backend `name`: the keys of the scenario's
+    ``[traffic.<backend>]`` table (when it names the same backend) that this backend's config
+    also has — the demand (``insertion_rate`` or ``vehicles_per_lane_km``) and the simulator's
+    options — under the env's own `traffic` keys `own`, which win. A demand key in `own`
+    replaces the scenario's demand as a whole (the two demand keys exclude each other)."""
+    if scenario_backend != name or name not in ENV_BACKENDS:
+        return dict(own)
+    fields = {f.name for f in dataclasses.fields(ENV_BACKENDS.get(name).Config)}
+    taken = {k: v for k, v in scenario_params.items() if k in fields and k not in SCENE_ONLY_KEYS}
+    if any(k in own for k in DEMAND_KEYS):
+        taken = {k: v for k, v in taken.items() if k not in DEMAND_KEYS}
+    return {**taken, **own}
 
 
 def make_backend(name: str, params: dict[str, Any] | None = None) -> SimBackend:
@@ -109,4 +138,12 @@ def make_backend(name: str, params: dict[str, Any] | None = None) -> SimBackend:
     return ENV_BACKENDS.get(name).from_params(params or {})
 
 
-__all__ = ["DT", "ENV_BACKENDS", "Frame", "SimBackend", "SimulatorError", "make_backend"]
+__all__ = [
+    "DT",
+    "ENV_BACKENDS",
+    "Frame",
+    "SimBackend",
+    "SimulatorError",
+    "make_backend",
+    "scenario_traffic",
+]

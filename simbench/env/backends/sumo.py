@@ -38,19 +38,22 @@ from __future__ import annotations
 
 import weakref
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from simbench.config import check_range
+from simbench.config import ADDED_FIELD, check_range
 from simbench.env.backends.base import DT, ENV_BACKENDS, Frame, SimBackend, SimulatorError
 from simbench.env.backends.signals import NetworkLinks
 from simbench.errors import ConfigError, InputFileError, SimbenchError
 from simbench.roads.source import RoadBuild
+from simbench.traffic.density import demand_advice, demand_setting
 from simbench.traffic.sumo import sumo_angle_to_heading
 from simbench.traffic.sumo_connection import (
+    MAX_TRACI_TIMEOUT_S,
+    TRACI_TIMEOUT_S,
     SumoConnection,
     SumoStartError,
     check_interface,
@@ -120,6 +123,9 @@ class SumoEnvConfig:
         --lanechange.duration); 0 makes them one-step jumps of a lane width.
     interface: ``libsumo`` (in this process, fastest) or ``traci`` (SUMO in a child process:
         survives SUMO crashes, several envs per process); see the module docstring.
+    traci_timeout_s: with ``traci``, seconds one call may wait for the SUMO child before it
+        counts as hung (a `SimulatorError`): how long a stopped or deadlocked child goes
+        unnoticed; raise it for huge networks whose steps take long.
     """
 
     insertion_rate: float | None = None
@@ -128,6 +134,7 @@ class SumoEnvConfig:
     time_to_teleport: float = -1.0
     lane_change_duration: float = 3.0
     interface: str = "libsumo"
+    traci_timeout_s: float = field(default=TRACI_TIMEOUT_S, metadata=ADDED_FIELD)
 
     def __post_init__(self) -> None:
         p = "traffic.sumo"
@@ -137,6 +144,9 @@ class SumoEnvConfig:
             check_range(f"{p}.time_to_teleport", self.time_to_teleport, 0.0, 3600.0, lo_open=True)
         check_range(f"{p}.lane_change_duration", self.lane_change_duration, 0.0, 10.0)
         check_interface(f"{p}.interface", self.interface)
+        check_range(
+            f"{p}.traci_timeout_s", self.traci_timeout_s, 0.0, MAX_TRACI_TIMEOUT_S, lo_open=True
+        )
 
 
 @ENV_BACKENDS.register("sumo")
@@ -193,10 +203,15 @@ class SumoBackend(SimBackend):
             if reasons:
                 self.start_info["traffic_redraw_reasons"] = reasons
             return frames
+        now = demand_setting("traffic", cfg.insertion_rate, cfg.vehicles_per_lane_km)
         raise SimulatorError(
             f"no traffic draw out of {MAX_DRAWS} could start an episode ({reasons[-1]}); "
-            "is the network connected, is traffic.sumo.insertion_rate too high?"
+            f"is the network connected, is the demand ({now}) too high?"
         )
+
+    def demand_advice(self) -> str | None:
+        cfg: SumoEnvConfig = self.config
+        return demand_advice("traffic", cfg.insertion_rate, cfg.vehicles_per_lane_km)
 
     def _start_once(
         self, net: Path, rng: np.random.Generator, history_steps: int, episode_s: float
@@ -227,7 +242,7 @@ class SumoBackend(SimBackend):
             "true",
         ]
         try:
-            ls = start_sumo(cfg.interface, cmd)
+            ls = start_sumo(cfg.interface, cmd, cfg.traci_timeout_s)
         except SumoStartError as exc:
             raise InputFileError(f"SUMO cannot load network {net}: {exc}") from None
         self._ls = ls

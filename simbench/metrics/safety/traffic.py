@@ -15,9 +15,15 @@ class TrafficNearby(SafetyMetric):
     name = "traffic"
     MESSAGE = (
         "the ego's 60 m x 30 m patch held no other vehicle for {:g} s: the traffic is too "
-        "sparse for this network (a rate per network thins out on a large one); set the "
-        "env's traffic.vehicles_per_lane_km (sumo backend) for traffic that scales with it"
+        "sparse for this network; {}"
     )
+    ADVICE = (
+        "set the env's traffic.vehicles_per_lane_km (sumo backend) for traffic that scales "
+        "with the network"
+    )
+    # What to change, saying what is set (`simbench.traffic.density.demand_advice`); the env
+    # sets it from its backend's traffic config.
+    advice: str = ADVICE
 
     def reset(self, road: RoadContext, dt: float) -> None:
         super().reset(road, dt)
@@ -33,7 +39,8 @@ class TrafficNearby(SafetyMetric):
         self._run = 0 if n else self._run + 1
         self._longest = max(self._longest, self._run)
         if self._run == round(ALONE_WARN_S / self.dt):
-            warnings.warn(self.MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
+            message = self.MESSAGE.format(ALONE_WARN_S, self.advice)
+            warnings.warn(message, RuntimeWarning, stacklevel=2)
         return {"agents_in_patch": float(n)}
 
     def summary(self) -> dict[str, float]:
