@@ -112,6 +112,7 @@ def predictor_dataset(
         max_agents=m.max_agents,
         uses_lowrank=m.map_uncertainty == "lowrank",
         invariant=m.map_uncertainty == "invariant",
+        factor_rank=m.map_rank if m.map_samples else 0,
     )
 
 

@@ -52,7 +52,7 @@ def lane_anchor(
     lines = _centerlines(points, classes)
     if lines is None:
         return None
-    path, found = _anchor_kernel(
+    path, found, _ = _anchor_kernel(
         lines,
         np.asarray(origin, np.float64).reshape(1, 2),
         np.array([float(heading)]),
@@ -100,20 +100,27 @@ def batch_anchors(
     points: np.ndarray,
     classes: np.ndarray,
     steps: int,
-) -> tuple[np.ndarray, np.ndarray]:
+    with_elements: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Anchors of the A agents of one keyframe: (A, steps, 2) float32 scene frame and (A,)
     bool; agents without a valid current state or a lane get none. The same anchors as
     `lane_anchor` agent by agent, in one compiled pass (`_anchor_kernel`): the closed loop
-    asks for them every 0.1 s."""
+    asks for them every 0.1 s.
+
+    with_elements: also return (A, MAX_LINKS + 1) int64, the rows of `points` of the lines
+    each anchor follows in order, −1 padded (all −1 without an anchor) — what a precision
+    gate weights the anchor by (`gate.anchor_weight`)."""
     a = len(heading)
     lines = _centerlines(points, classes)
     live = np.flatnonzero(history_valid[:, -1])
+    used = np.full((a, MAX_LINKS + 1), -1, np.int64)
     if lines is None or len(live) == 0:
-        return np.zeros((a, steps, 2), np.float32), np.zeros(a, bool)
+        empty = np.zeros((a, steps, 2), np.float32), np.zeros(a, bool)
+        return (*empty, used) if with_elements else empty
     speeds = current_speeds(
         np.ascontiguousarray(history), np.ascontiguousarray(history_valid), live, DT_S
     )
-    path, found = _anchor_kernel(
+    path, found, line_rows = _anchor_kernel(
         np.ascontiguousarray(lines),
         np.ascontiguousarray(history[live, -1], np.float64),
         np.ascontiguousarray(heading[live], np.float64),
@@ -126,7 +133,12 @@ def batch_anchors(
     ok = np.zeros(a, bool)
     out[live[found]] = path[found]
     ok[live] = found
-    return out, ok
+    if not with_elements:
+        return out, ok
+    rows = np.flatnonzero(np.asarray(classes) == MapClass.CENTERLINE)  # line -> element row
+    picked = line_rows[found]
+    used[live[found]] = np.where(picked >= 0, rows[np.maximum(picked, 0)], -1)
+    return out, ok, used
 
 
 @njit(cache=True)
@@ -138,9 +150,10 @@ def _anchor_kernel(
     steps: int,
     dt: float,
     max_links: int,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Anchors (A, steps, 2) of agents at `origins` (A, 2) with `headings` and `speeds` (A,)
-    on centerlines (L, N, 2), and whether each has one (A,).
+    on centerlines (L, N, 2), whether each has one (A,), and the lines each follows in order
+    (A, max_links + 1) int64, −1 padded.
 
     Per agent: the best projection on any segment (distance + `ANGLE_COST_M` · heading error,
     within `MAX_OFFSET_M` and `MAX_ANGLE`, each line followed in the direction nearer the
@@ -153,6 +166,7 @@ def _anchor_kernel(
     pi = np.pi
     out = np.zeros((len(origins), steps, 2))
     found = np.zeros(len(origins), np.bool_)
+    followed = np.full((len(origins), max_links + 1), -1, np.int64)
     # both ends of every line (`_Ends`): start point and first-segment angle per orientation
     second = min(1, n - 1)
     start = np.empty((n_lines, 2, 2))
@@ -203,7 +217,9 @@ def _anchor_kernel(
             count += 1
         used = np.zeros(n_lines, np.bool_)
         used[e] = True
-        for _ in range(max_links):
+        chain = np.full(max_links + 1, -1, np.int64)
+        chain[0] = e
+        for link in range(max_links):
             ex, ey = path[count - 1, 0], path[count - 1, 1]
             direction = math.atan2(ey - path[count - 2, 1], ex - path[count - 2, 0])
             cheapest, ce, co = np.inf, -1, 0
@@ -221,6 +237,7 @@ def _anchor_kernel(
             if ce < 0:
                 break
             used[ce] = True
+            chain[link + 1] = ce
             for k in range(1, n):
                 src = k if co == 0 else n - 1 - k
                 path[count, 0], path[count, 1] = lines[ce, src, 0], lines[ce, src, 1]
@@ -251,4 +268,5 @@ def _anchor_kernel(
             out[q, k, 0] = xs[k] + beyond * tx
             out[q, k, 1] = ys[k] + beyond * ty
         found[q] = True
-    return out, found
+        followed[q] = chain
+    return out, found, followed

@@ -16,6 +16,9 @@ _ENCODER_UNCERTAINTY = {
     "segments": ("none", "invariant"),
 }
 CONFIDENCE_MODES = ("film", "concat", "none")
+# How an element's covariance can take its influence away (`gate`): not at all, or by its
+# precision — a log-gate on its agent–map attention logit that tends to −∞ as Σ grows.
+MAP_GATES = ("none", "precision")
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,17 @@ class PredictorConfig:
     map_embed_dim: D_e, width of the map point embedding (128 in the paper).
     lane_anchor: give each agent its lane-following path at its speed (`anchors`), read off
         the map, which every decoder mode may follow through a learned gate.
+    map_gate: "none", or "precision" (`gate`): each element's agent–map attention logit gets
+        log g = −p·log(1 + u), u a learned precision-weighted mean of its points' tangent and
+        normal variances, so an element whose Σ grows loses its influence (g → 0), a certain
+        one (Σ = 0) keeps it exactly; the lane anchor is weighted by the gates of the lines it
+        follows. With every element gated out the network is its own no-map path.
+    map_dropout: probability that a training keyframe is shown without its map (no elements,
+        no anchors), so that the network's no-map path — where a precision gate takes it as
+        Σ grows — is trained too; 0 in evaluation always.
+    map_samples: K > 0 — the segment encoder embeds K draws of each element from N(μ, Σ)
+        (its low-rank factor and per-point residual marginals) and averages their embeddings
+        (a sample-based, gauge-free encoding of the uncertainty); 0: the means only.
     max_agents: agents per scene given to the model — the ego and its nearest neighbours
         with a valid current state (agent–agent attention costs O(A² T)).
     """
@@ -62,6 +76,9 @@ class PredictorConfig:
     map_embed_dim: int = 128
     map_encoder: str = "pooled"
     lane_anchor: bool = False
+    map_gate: str = "none"
+    map_dropout: float = 0.0
+    map_samples: int = 0
     dropout: float = 0.1
     max_agents: int = 32
 
@@ -90,6 +107,14 @@ class PredictorConfig:
                 f"predictor.map_encoder = {self.map_encoder!r}; allowed: {', '.join(allowed)}"
             )
         check_range("predictor.map_embed_dim", self.map_embed_dim, 8, 1024)
+        check_choice("predictor.map_gate", self.map_gate, MAP_GATES)
+        check_range("predictor.map_dropout", self.map_dropout, 0.0, 1.0, hi_open=True)
+        check_range("predictor.map_samples", self.map_samples, 0, 64)
+        if self.map_samples and self.map_encoder != "segments":
+            raise ConfigError(
+                f"predictor.map_samples = {self.map_samples} needs predictor.map_encoder = "
+                f"'segments' (got {self.map_encoder!r}); 0 keeps the means only"
+            )
         check_range("predictor.dropout", self.dropout, 0.0, 0.9)
         check_range("predictor.max_agents", self.max_agents, 1, 1024)
 

@@ -16,6 +16,7 @@ out of the ego metrics (`agent_mask` false) while the other agents are still use
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Sequence
@@ -37,6 +38,7 @@ from simbench.models.predictor.map_features import (
     INVARIANT_DIM,
     diagonal_only,
     invariant_features,
+    principal_factor,
 )
 from simbench.uncertainty import HEADS
 
@@ -303,6 +305,9 @@ class PredictorDataset(torch.utils.data.Dataset):
 
     map_rank: R of a predictor that uses low-rank features (`uses_lowrank`): an export from an
     LRPD mapper must have exactly this rank (a factor's columns are the mapper's own basis).
+    factor_rank: R > 0 gives the built-in observation maps the rows of a rank-R principal
+    factor of their Σ (`map_features.principal_factor`; a sample-based encoder draws the
+    structure from it); 0 leaves them without one.
     """
 
     def __init__(
@@ -316,6 +321,7 @@ class PredictorDataset(torch.utils.data.Dataset):
         max_agents: int = 32,
         uses_lowrank: bool = True,
         invariant: bool = False,
+        factor_rank: int = 0,
     ) -> None:
         ds = data if isinstance(data, Dataset) else open_dataset(data)
         self.root = ds.root
@@ -349,7 +355,11 @@ class PredictorDataset(torch.utils.data.Dataset):
             elif str(maps) == NO_MAP:
                 est = MapEstimate.empty(ds.num_points)
             elif str(maps) in (OBSERVATION, OBSERVATION_DIAG):
-                est = MapEstimate.observation(kf, diagonal=str(maps) == OBSERVATION_DIAG)
+                diagonal = str(maps) == OBSERVATION_DIAG
+                est = MapEstimate.observation(kf, diagonal=diagonal)
+                if factor_rank:
+                    cov = diagonal_only(kf.obs_cov) if diagonal else kf.obs_cov
+                    est = dataclasses.replace(est, lowrank=principal_factor(cov, factor_rank))
             else:
                 est = store.get(kf.frame_id)
             self.items.append((sample, est))
@@ -379,16 +389,18 @@ def _check_steps(root: Path, kf: Keyframe, history_steps: int, future_steps: int
 def _anchors(items: Sequence[tuple[AgentSample, MapEstimate]]) -> dict[str, torch.Tensor]:
     from simbench.models.predictor.anchors import batch_anchors
 
-    paths, valid = [], []
+    paths, valid, lines = [], [], []
     for s, m in items:
-        p, ok = batch_anchors(
-            s.history, s.history_valid, s.heading, m.mean, m.classes, s.future.shape[1]
+        p, ok, used = batch_anchors(
+            s.history, s.history_valid, s.heading, m.mean, m.classes, s.future.shape[1], True
         )
         paths.append(p)
         valid.append(ok)
+        lines.append(used)
     return {
         "lane_anchor": torch.from_numpy(_pad(paths)),
         "lane_anchor_valid": torch.from_numpy(_pad(valid, False)),
+        "lane_anchor_elements": torch.from_numpy(_pad(lines, -1)),
     }
 
 

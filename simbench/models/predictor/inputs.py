@@ -26,7 +26,9 @@ class PredictorInput:
     map_invariant: (B, E, N, 6) float or None — the rotation- and gauge-invariant covariance
         features of `simbench.models.predictor.map_features` (None: all zero, a certain map).
     lane_anchor: (B, A, F, 2) float, metres, scene frame, or None — each agent's
-        lane-following path at its speed (`anchors`); lane_anchor_valid: (B, A) bool.
+        lane-following path at its speed (`anchors`); lane_anchor_valid: (B, A) bool;
+        lane_anchor_elements: (B, A, L) int64 or None — the map element rows each anchor
+        follows, −1 padded (read by a precision gate, `gate`; None: the anchor is not gated).
     """
 
     history: torch.Tensor
@@ -42,6 +44,7 @@ class PredictorInput:
     map_invariant: torch.Tensor | None = None
     lane_anchor: torch.Tensor | None = None
     lane_anchor_valid: torch.Tensor | None = None
+    lane_anchor_elements: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> PredictorInput:
         moved = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -67,4 +70,5 @@ class PredictorInput:
             map_invariant=self.map_invariant,  # invariant by construction
             lane_anchor=None if self.lane_anchor is None else self.lane_anchor @ rot.T + t,
             lane_anchor_valid=self.lane_anchor_valid,
+            lane_anchor_elements=self.lane_anchor_elements,
         )

@@ -138,3 +138,22 @@ def diagonal_only(cov: np.ndarray) -> np.ndarray:
     (per-coordinate independent) version of Σ."""
     cov = np.asarray(cov)
     return np.einsum("eij,ij->eij", cov, np.eye(cov.shape[-1]))
+
+
+def principal_factor(cov: np.ndarray, rank: int) -> np.ndarray:
+    """(E, N, 2, R) float32, per point the rows of F = V_R·diag(√λ_R), the R leading
+    eigenpairs of each covariance (E, 2N, 2N) m²: Σ − F·Fᵀ is positive semi-definite, so F is
+    a low-rank factor (the rows a sample-based encoder draws the structure from) whose
+    residual marginals are valid. Each column's largest entry is made positive (the factor is
+    then a function of Σ, up to ties of eigenvalues). R larger than 2N is padded with zeros."""
+    cov = np.asarray(cov, np.float64)
+    e, n2 = cov.shape[0], cov.shape[-1]
+    out = np.zeros((e, n2, rank))
+    if e and rank:
+        lam, vec = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
+        r = min(rank, n2)
+        lam, vec = lam[:, ::-1][:, :r], vec[:, :, ::-1][:, :, :r]
+        big = np.take_along_axis(vec, np.abs(vec).argmax(1)[:, None], 1)
+        vec = vec * np.where(big < 0, -1.0, 1.0)
+        out[:, :, :r] = vec * np.sqrt(np.maximum(lam, 0.0))[:, None]
+    return out.reshape(e, n2 // 2, 2, rank).astype(np.float32)

@@ -25,6 +25,7 @@ form cheap on a CPU (the unfactored forms cost O(A²·T·D²) and O(A·E·N·P·
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -32,6 +33,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from simbench.models.predictor.config import PredictorConfig
+from simbench.models.predictor.gate import PrecisionGate, anchor_weight
 from simbench.models.predictor.inputs import PredictorInput
 from simbench.models.predictor.segments import SegmentMapEncoder
 
@@ -104,9 +106,15 @@ class _FeatureAttention(nn.Module):
         self.ff = _feed_forward(dim, dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, query: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        query: torch.Tensor,
+        feats: torch.Tensor,
+        mask: torch.Tensor,
+        bias: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """query (..., D), feats (..., K, key_dim), mask (..., K) bool with at least one True
-        per row -> (..., D)."""
+        per row, bias (..., K) float or None, added to every head's logits -> (..., D)."""
         *lead, d = query.shape
         h, c = self.heads, d // self.heads
         kd = feats.shape[-1]
@@ -116,6 +124,8 @@ class _FeatureAttention(nn.Module):
         qf = torch.bmm(q.transpose(0, 1), self.k.weight.reshape(h, c, kd)).transpose(0, 1)
         f = feats.reshape(n, -1, kd)
         scores = torch.bmm(qf, f.transpose(1, 2))  # (n, H, K)
+        if bias is not None:
+            scores = scores + bias.reshape(n, 1, -1)
         scores = scores.masked_fill(~mask.reshape(n, 1, -1), float("-inf"))
         pooled = torch.bmm(scores.softmax(-1), f)  # (n, H, key_dim)
         wv = self.v.weight.reshape(h, c, kd).transpose(1, 2)
@@ -285,6 +295,18 @@ class MapPointEncoder(nn.Module):
         return self.proj(emb)
 
 
+def _drop_maps(inp: PredictorInput, p: float) -> PredictorInput:
+    """`inp` with each scene's map (elements and anchors) removed with probability p, drawn
+    from torch's global generator (as dropout's masks are)."""
+    keep = torch.rand(inp.map_mask.shape[0], device=inp.map_mask.device) >= p
+    anchors = inp.lane_anchor_valid
+    return dataclasses.replace(
+        inp,
+        map_mask=inp.map_mask & keep[:, None],
+        lane_anchor_valid=None if anchors is None else anchors & keep[:, None],
+    )
+
+
 class HiVTPredictor(nn.Module):
     """HiVT-style predictor; see the module docstring."""
 
@@ -306,6 +328,7 @@ class HiVTPredictor(nn.Module):
         pooled = cfg.map_encoder == "pooled"
         self.map_encoder = MapPointEncoder(cfg) if pooled else SegmentMapEncoder(cfg)
         self.null_map = nn.Parameter(torch.zeros(d))
+        self.gate = PrecisionGate() if cfg.map_gate == "precision" else None
         self.al = _FeatureAttention(d, cfg.num_heads, cfg.dropout)
         self.edge = _mlp(4, d)
         self.node_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.global_layers))
@@ -323,6 +346,8 @@ class HiVTPredictor(nn.Module):
 
     def forward(self, inp: PredictorInput) -> Forecast:
         cfg = self.cfg
+        if self.training and cfg.map_dropout > 0:
+            inp = _drop_maps(inp, cfg.map_dropout)
         hist = inp.history[:, :, -(cfg.history_steps + 1) :]
         valid = inp.history_valid[:, :, -(cfg.history_steps + 1) :]
         b, a, t, _ = hist.shape
@@ -371,7 +396,11 @@ class HiVTPredictor(nn.Module):
             tokens = self.map_encoder(inp, origin, inp.heading, map_ok & inp.agent_mask[..., None])
         tokens = torch.cat([self.null_map.expand(b, a, 1, -1), tokens], 2)
         map_ok = torch.cat([map_ok.new_ones(b, a, 1), map_ok], -1)
-        h = self.al(h, tokens, map_ok)
+        log_gate = bias = None
+        if self.gate is not None:  # the no-map token keeps logit bias 0
+            log_gate = self.gate(inp.map_mean, inp.map_cov, inp.map_class)  # (B, E)
+            bias = F.pad(log_gate, (1, 0))[:, None].expand(b, a, -1)
+        h = self.al(h, tokens, map_ok, bias)
 
         # Global interaction with relative-pose edges (position and heading of j in i's frame).
         rel_now = local(origin[:, None] - origin[:, :, None], cij[:, :, 0], sij[:, :, 0])
@@ -385,13 +414,15 @@ class HiVTPredictor(nn.Module):
         anchor = None
         if cfg.lane_anchor:  # the lane-following path in each agent's frame, or zeros
             f = cfg.future_steps
-            ok = torch.zeros(b, a, dtype=torch.bool, device=h.device)
             anchor = h.new_zeros(b, a, f, 2)
+            weight = h.new_zeros(b, a)  # 1 with an anchor, 0 without; gated below
             if inp.lane_anchor is not None and inp.lane_anchor_valid is not None:
-                ok = inp.lane_anchor_valid
+                weight = inp.lane_anchor_valid.to(h.dtype)
+                if log_gate is not None:  # an anchor fades out with the lines it follows
+                    weight = weight * anchor_weight(log_gate, inp.lane_anchor_elements)
                 rel = inp.lane_anchor[:, :, :f] - origin[:, :, None]
-                anchor = local(rel, ci, si) * ok[..., None, None]
-            okf = ok[..., None].to(h.dtype)
+                anchor = local(rel, ci, si) * weight[..., None, None]
+            okf = weight[..., None]
             h = h + self.anchor_embed(torch.cat([anchor.reshape(b, a, -1) * 0.1, okf], -1))
 
         # Multimodal decoder.
