@@ -26,7 +26,11 @@ Architecture:
   point features; point means = the final reference points mapped to metres; the uncertainty
   head's raw parameters from the instance's point features and the (stop-gradient) positions
   of its points — the noise grows with range — (each point contributes through a small
-  per-point projection, so per-point scales and low-rank factors can both be local).
+  per-point projection, so per-point scales and low-rank factors can both be local). With
+  ``model.uncertainty_inputs = "sensor"`` each point's projection also reads its range, the
+  raster's visibility and cue (return strength) around it, the sensor's visibility flag and
+  the query's class probabilities (`simbench.models.mapper.sensor_inputs`), all
+  stop-gradient.
 """
 
 from __future__ import annotations
@@ -39,9 +43,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from simbench.errors import DataError
+from simbench.errors import ConfigError, DataError
 from simbench.models.mapper.config import ModelConfig
 from simbench.models.mapper.heads import distribution, num_extra
+from simbench.models.mapper.sensor_inputs import (
+    evidence_maps,
+    num_sensor_features,
+    seen_flags,
+    sensor_features,
+)
 
 _UNC_POINT_CHANNELS = 8  # per-point channels fed to the uncertainty head
 _CLASS_PRIOR = 5.0  # initial logit offset of a proposal's observed class (focal prior -4.6)
@@ -85,6 +95,9 @@ class MapperOutput:
     extra: (B, Q, E) the uncertainty head's raw parameters besides the mean.
     features: (B, Q, N, d) the decoder's point features the heads read (None once detached
         from the model, e.g. after `iterate_outputs`).
+    sensor: (B, Q, N, 4 + C) the stop-gradient per-point sensor features the uncertainty
+        head read (`simbench.models.mapper.sensor_inputs`); None unless
+        ``uncertainty_inputs = "sensor"``.
     """
 
     logits: torch.Tensor
@@ -92,6 +105,7 @@ class MapperOutput:
     points: torch.Tensor
     extra: torch.Tensor
     features: torch.Tensor | None = None
+    sensor: torch.Tensor | None = None
 
     @property
     def mean(self) -> torch.Tensor:
@@ -270,6 +284,11 @@ class Mapper(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        if cfg.in_channels == 0:
+            raise ConfigError(
+                "model.in_channels = 0 (follow the data) is resolved from the training data by "
+                "`simbench train mapper`; a mapper is built with its number of raster channels"
+            )
         self.cfg = cfg
         d, n, q = cfg.d_model, cfg.num_points, cfg.num_queries
         self.encoder = BevEncoder(cfg)
@@ -296,8 +315,10 @@ class Mapper(nn.Module):
             self.prop_point = _mlp(3, d, d)
             self.prop_class = nn.Parameter(torch.full((c,), _CLASS_PRIOR))
         self.n_extra = num_extra(cfg.head, n, cfg.rank)
+        sensor = cfg.uncertainty_inputs == "sensor"
+        self.n_sensor = num_sensor_features(cfg.num_classes) if sensor else 0
         if self.n_extra > 0:
-            self.unc_point = nn.Linear(d + 2, _UNC_POINT_CHANNELS)
+            self.unc_point = nn.Linear(d + 2 + self.n_sensor, _UNC_POINT_CHANNELS)
             self.unc_head = _mlp(n * _UNC_POINT_CHANNELS + d, d, self.n_extra)
             # Start near zero raw parameters (unit scales, no low-rank part) ...
             nn.init.normal_(self.unc_head[-1].weight, std=1e-3)
@@ -352,10 +373,12 @@ class Mapper(nn.Module):
         if raster.ndim != 4 or raster.shape[1] != self.cfg.in_channels:
             raise DataError(
                 f"mapper expects rasters (B, {self.cfg.in_channels}, H, W), got "
-                f"{tuple(raster.shape)}"
+                f"{tuple(raster.shape)}; a sensor with the cue channel ([noise.cue]) gives 6 "
+                "channels, one without it 5: use the mapper's sensor"
             )
         b = raster.shape[0]
         fmap = self.encoder(raster)
+        evidence = evidence_maps(raster) if self.n_sensor else None
         x = (self.inst_content[:, None] + self.pt_content[None]).expand(b, -1, -1, -1)
         ref_logit = self.inst_ref[:, None] + self.pt_ref[None]  # (Q, N, 2), inverse-sigmoid space
         ref = torch.sigmoid(ref_logit).expand(b, -1, -1, -1)
@@ -366,6 +389,10 @@ class Mapper(nn.Module):
                     "this mapper seeds its queries from the observation: pass proposals"
                 )
             x, ref, class_prior = self._seed(x, ref, proposals)
+        seen = None
+        if self.n_sensor:
+            visible = None if proposals is None else proposals.visible & proposals.mask[..., None]
+            seen = seen_flags(visible, b, self.cfg.num_queries, self.cfg.num_points, x)
         outputs = []
         last = len(self.layers) - 1
         for i, (layer, update) in enumerate(zip(self.layers, self.ref_update)):
@@ -373,7 +400,7 @@ class Mapper(nn.Module):
             x = layer(x, pos, ref, fmap)
             new_ref = torch.sigmoid(_inverse_sigmoid(ref) + update(x))
             if every_layer or i == last:
-                outputs.append(self._heads(x, new_ref, class_prior))
+                outputs.append(self._heads(x, new_ref, class_prior, evidence, seen))
             ref = new_ref.detach()
         return outputs
 
@@ -410,21 +437,50 @@ class Mapper(nn.Module):
         return x, ref, prior
 
     def _heads(
-        self, x: torch.Tensor, points_norm: torch.Tensor, class_prior: torch.Tensor | None
+        self,
+        x: torch.Tensor,
+        points_norm: torch.Tensor,
+        class_prior: torch.Tensor | None,
+        evidence: torch.Tensor | None = None,
+        seen: torch.Tensor | None = None,
     ) -> MapperOutput:
         pooled = x.mean(dim=2)
         logits = self.cls_head(pooled)
         if class_prior is not None:
             logits = logits + class_prior
-        extra = self.uncertainty_raw(x, points_norm)
-        return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra, x)
+        sensor = None
+        if self.n_sensor:
+            assert evidence is not None and seen is not None
+            sensor = self.sensor_features(points_norm, logits, evidence, seen)
+        extra = self.uncertainty_raw(x, points_norm, sensor)
+        return MapperOutput(logits, points_norm, self.to_metres(points_norm), extra, x, sensor)
 
-    def uncertainty_raw(self, x: torch.Tensor, points_norm: torch.Tensor) -> torch.Tensor:
+    def sensor_features(
+        self,
+        points_norm: torch.Tensor,
+        logits: torch.Tensor,
+        evidence: torch.Tensor,
+        seen: torch.Tensor,
+    ) -> torch.Tensor:
+        """`simbench.models.mapper.sensor_inputs.sensor_features` in this mapper's BEV."""
+        p = points_norm.detach()
+        rng = self.to_metres(p).norm(dim=-1, keepdim=True) / float(self.cfg.bev.radius)
+        return sensor_features(p, rng, logits, evidence, seen)
+
+    def uncertainty_raw(
+        self, x: torch.Tensor, points_norm: torch.Tensor, sensor: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The uncertainty head's raw parameters (B, Q, E) from point features x (B, Q, N, d)
-        and the normalised point means (B, Q, N, 2), read at a stop-gradient position."""
+        and the normalised point means (B, Q, N, 2), read at a stop-gradient position, and
+        (``uncertainty_inputs = "sensor"``) the per-point `sensor` features (B, Q, N, 4 + C)."""
         if self.n_extra == 0:
             return x.new_zeros(*x.shape[:2], 0)
-        per_point = self.unc_point(torch.cat([x, points_norm.detach()], dim=-1)).flatten(2)
+        inputs = [x, points_norm.detach()]
+        if self.n_sensor:
+            if sensor is None:
+                raise DataError("this mapper's uncertainty head reads the sensor features")
+            inputs.append(sensor.detach())
+        per_point = self.unc_point(torch.cat(inputs, dim=-1)).flatten(2)
         return self.unc_head(torch.cat([per_point, x.mean(dim=2)], dim=-1))
 
     def distribution(self, out: MapperOutput, kappa: float = 1.0):
