@@ -34,6 +34,7 @@ from simbench.data.manifest import (
 from simbench.data.reader import open_dataset
 from simbench.data.shard import ShardReader, write_shard
 from simbench.errors import ConfigError, DataError
+from simbench.perception.law import AMPLITUDE, WHITE_SIGMA
 
 RESCALE_KEY = "noise_rescale"  # where the manifest's config records the amplitudes
 
@@ -56,10 +57,18 @@ def rescale_keyframe(kf: Keyframe, amplitude: float) -> Keyframe:
         )
     a = float(amplitude)
     gt = kf.gt_points[kf.obs_gt_index]
+    laws = {}
+    for name in ("gt_law", "obs_law"):  # recorded laws (varied data): amplitude and σ_w scale
+        law = getattr(kf, name)
+        if law is not None:
+            law = law.copy()
+            law[:, [AMPLITUDE, WHITE_SIGMA]] *= a
+            laws[name] = law
     return kf.replace(
         obs_points=gt + a * (kf.obs_points - gt),
         obs_cov=(a * a) * kf.obs_cov,
         obs_rigid_cov=(a * a) * kf.obs_rigid_cov,
+        **laws,
     )
 
 
