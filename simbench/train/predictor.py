@@ -111,7 +111,7 @@ def predictor_dataset(
         min_score=cfg.train.min_score,
         max_agents=m.max_agents,
         uses_lowrank=m.map_uncertainty == "lowrank",
-        invariant=m.map_uncertainty == "invariant",
+        invariant=m.reads_invariant,
         factor_rank=m.map_rank if m.map_samples else 0,
     )
 

@@ -7,13 +7,13 @@ from dataclasses import dataclass
 from simbench.config import check_choice, check_range
 from simbench.errors import ConfigError
 
-MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank", "invariant")
+MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank", "invariant", "correlations")
 MAP_ENCODERS = ("pooled", "segments")
 # What each encoder can read: the pooled encoder rotates raw features into agent frames, the
 # segment encoder reads the rotation-invariant covariance features of `map_features`.
 _ENCODER_UNCERTAINTY = {
     "pooled": ("none", "diag", "full2x2", "lowrank"),
-    "segments": ("none", "invariant"),
+    "segments": ("none", "invariant", "correlations"),
 }
 CONFIDENCE_MODES = ("film", "concat", "none")
 # How an element's covariance can take its influence away (`gate`): not at all, or by its
@@ -38,7 +38,9 @@ class PredictorConfig:
         "diag" (σ²x, σ²y), "full2x2" (plus the x–y covariance), "lowrank" (plus l_x, l_y) —
         these with the pooled encoder; "invariant" (the gauge- and rotation-invariant
         features of `map_features`: tangent/normal deviations and neighbour correlations)
-        with the segment encoder.
+        with the segment encoder; "correlations" (only the four scale-free ones of those:
+        ρ_tn and the neighbour correlations — with a precision gate carrying the scale, the
+        element tokens then do not change when Σ is scaled).
     map_encoder: "pooled" (one linear layer per point, max over points: the first version,
         which loses the order of the points) or "segments" (HiVT-style: per point its
         position, the vector to the next point and its index along the element, in the
@@ -117,6 +119,11 @@ class PredictorConfig:
             )
         check_range("predictor.dropout", self.dropout, 0.0, 0.9)
         check_range("predictor.max_agents", self.max_agents, 1, 1024)
+
+    @property
+    def reads_invariant(self) -> bool:
+        """Whether the model reads the invariant features (`map_features`) of its maps."""
+        return self.map_uncertainty in ("invariant", "correlations")
 
     @property
     def point_feature_dim(self) -> int:

@@ -10,7 +10,8 @@ frame of every agent by
 — its position, the vector to the next point (HiVT's lane vector; the last point repeats the
 previous one), its index along the element, its distance scaled by the local radius r, and,
 with `map_uncertainty = "invariant"`, the six rotation- and gauge-invariant covariance
-features of `map_features` (scalars, so they need no rotation) — and goes through a
+features of `map_features` (scalars, so they need no rotation; "correlations": the four of
+them that do not change when Σ is scaled) — and goes through a
 two-layer MLP before the max over points. The element embedding then gets the confidence
 (FiLM or concatenated) and a class embedding like the pooled encoder's.
 
@@ -40,6 +41,7 @@ from simbench.models.predictor.inputs import PredictorInput
 from simbench.models.predictor.map_features import INVARIANT_DIM
 
 GEOMETRY_DIM = 6
+SCALE_COLUMNS = 2  # s_t, s_n lead `map_features.INVARIANT_NAMES`; the rest are scale-free
 EVAL_DRAW_SEED = 0
 
 
@@ -84,7 +86,8 @@ def draw_offsets(
 
 def segment_feature_dim(cfg: PredictorConfig) -> int:
     """P, the width of one point's features for `cfg`."""
-    extra = INVARIANT_DIM if cfg.map_uncertainty == "invariant" else 0
+    extra = {"invariant": INVARIANT_DIM, "correlations": INVARIANT_DIM - SCALE_COLUMNS}
+    extra = extra.get(cfg.map_uncertainty, 0)
     return GEOMETRY_DIM + extra + (cfg.confidence == "concat")
 
 
@@ -159,9 +162,11 @@ class SegmentMapEncoder(nn.Module):
             index[:, None].expand(*lead, n, 1),
             rel.norm(dim=-1, keepdim=True) / cfg.local_radius,
         ]
-        if cfg.map_uncertainty == "invariant":
+        if cfg.reads_invariant:
             inv = inp.map_invariant
             inv = mean.new_zeros(m, n, INVARIANT_DIM) if inv is None else inv[bi, ei]
+            if cfg.map_uncertainty == "correlations":
+                inv = inv[..., SCALE_COLUMNS:]
             parts.append(inv[:, None].expand(*lead, n, -1) if k else inv)
         if cfg.confidence == "concat":
             score = inp.map_score[bi, ei].reshape(-1, *[1] * (len(lead) + 1))
