@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from simbench.models.predictor.uncertainty_response import (
     scale_uncertainty,
     uncertainty_response,
 )
-from simbench.scenario import scenario_from_dict
+from simbench.scenario import resolve_scenario_path, scenario_from_dict
 from simbench.train.predictor import (
     PredictorRunConfig,
     PredictorTrainConfig,
@@ -169,6 +170,24 @@ def test_map_dropout_trains_the_no_map_path():
     assert seen[1][:, 0, 1:].any(-1).all()  # never in evaluation
 
 
+def test_scale_free_features_leave_the_response_to_sigma_to_the_gate():
+    """With map_uncertainty = "correlations" the tokens read only the scale-free invariant
+    features: without a gate, Σ × s changes nothing; with one, the forecasts move."""
+    inp, _ = _scene()
+    cov = inp.map_cov
+    inv = torch.rand(*inp.map_mean.shape[:3], 6)
+    inp = _with(inp, map_invariant=inv)
+    louder = _with(inp, map_cov=100 * cov, map_invariant=inv * torch.tensor([10.0] * 2 + [1.0] * 4))
+    torch.manual_seed(0)
+    plain = HiVTPredictor(_cfg(map_gate="none", map_uncertainty="correlations")).eval()
+    gated = HiVTPredictor(_cfg(map_uncertainty="correlations")).eval()
+    with torch.no_grad():
+        assert torch.equal(plain(inp).loc, plain(louder).loc)
+        assert (gated(inp).loc - gated(louder).loc).abs().max() > 1e-2
+    with pytest.raises(ConfigError, match="does not work with"):
+        PredictorConfig(map_uncertainty="correlations")
+
+
 def test_config_switches_are_validated():
     with pytest.raises(ConfigError, match="predictor.map_gate"):
         _cfg(map_gate="soft")
@@ -219,36 +238,31 @@ def test_mode_matched_distance():
 
 
 # --- per-scene noise ------------------------------------------------------------------------
-PREDICTION = {
-    "name": "tiny-prediction",
-    "seed": 3,
-    "road": {"source": "procedural", "procedural": {"num_blocks": 2}},
-    "traffic": {"backend": "sumo", "sumo": {"duration_s": 16.0, "warmup_s": 10.0,
-                                            "insertion_rate": 2.0}},
-    "patch": {"bev": {"x_min": -30.0, "x_max": 70.0, "y_min": -35.0, "y_max": 35.0}},
-    "dataset": {"scenes": 10, "scenes_per_shard": 5},
-    "noise": {
-        "white": {"enabled": True, "sigma": 0.05},
-        "along_line": {"enabled": True, "length_scale": 10.0, "sigma_normal0": 0.2,
-                       "sigma_normal1": 0.01, "sigma_tangent0": 0.1, "sigma_tangent1": 0.005},
-        "rigid": {"enabled": True},
-    },
-}  # fmt: skip
+def _varied_scenario():
+    """The built-in `varied` scenario (its noise law drawn per scene), small: two road blocks,
+    10 short scenes, on a patch that covers the 3 s future (as Table II(a)'s)."""
+    data = tomllib.loads(Path(resolve_scenario_path("varied")).read_text())
+    data.update(name="tiny-varied", seed=3)
+    data["road"]["procedural"] = {"num_blocks": 2}
+    data["traffic"]["sumo"] = {"duration_s": 16.0, "warmup_s": 10.0, "insertion_rate": 2.0}
+    data["patch"]["bev"] = {"x_min": -30.0, "x_max": 70.0, "y_min": -35.0, "y_max": 35.0}
+    data["dataset"].update(scenes=10, scenes_per_shard=5)
+    return scenario_from_dict(data)
 
 
 @pytest.fixture(scope="module")
 def varied(tmp_path_factory) -> dict[str, Path]:
-    """A small covering-patch SUMO dataset and its copy whose observation noise is scaled
-    per scene by a log-uniform amplitude in [0.3, 4] (emulating the `varied` conditions)."""
+    """A small `varied` dataset, and a copy whose observation noise is further scaled per
+    scene by a log-uniform amplitude in [0.3, 4] (`rescale`)."""
     root = tmp_path_factory.mktemp("varied")
-    generate_dataset(scenario_from_dict(PREDICTION), root / "src", progress=False)
+    generate_dataset(_varied_scenario(), root / "data", progress=False)
     amps = log_uniform_amplitudes(10, 0.3, 4.0, np.random.default_rng(0))
-    rescale_dataset(root / "src", root / "data", amps)
-    return {"src": root / "src", "data": root / "data", "amps": amps}
+    rescale_dataset(root / "data", root / "rescaled", amps)
+    return {"data": root / "data", "rescaled": root / "rescaled", "amps": amps}
 
 
 def test_rescaled_noise_is_exact_per_scene(varied):
-    src, dst = open_dataset(varied["src"]), open_dataset(varied["data"])
+    src, dst = open_dataset(varied["data"]), open_dataset(varied["rescaled"])
     assert dst.config[RESCALE_KEY]["amplitudes"] == pytest.approx(list(varied["amps"]))
     assert len(src) == len(dst)
     for i in range(0, len(src), 7):
@@ -257,19 +271,24 @@ def test_rescaled_noise_is_exact_per_scene(varied):
         gt = a.gt_points[a.obs_gt_index]
         np.testing.assert_allclose(b.obs_points - gt, amp * (a.obs_points - gt), atol=1e-9)
         np.testing.assert_allclose(b.obs_cov, amp**2 * a.obs_cov, rtol=1e-12)
+        np.testing.assert_allclose(b.obs_law[:, 0], amp * a.obs_law[:, 0])  # the drawn law
         # the whitened residuals are unchanged: the exactness contract holds on the copy
         np.testing.assert_allclose(whiten_frame(b)[0], whiten_frame(a)[0], atol=1e-6)
+    root = varied["rescaled"].parent
     with pytest.raises(DataError, match="already rescaled"):
-        rescale_dataset(varied["data"], varied["data"].parent / "again", varied["amps"])
+        rescale_dataset(varied["rescaled"], root / "again", varied["amps"])
     with pytest.raises(ConfigError, match="need 10 positive amplitudes"):
-        rescale_dataset(varied["src"], varied["data"].parent / "bad", [1.0])
+        rescale_dataset(varied["data"], root / "bad", [1.0])
 
 
 @pytest.fixture(scope="module")
 def trained(varied, tmp_path_factory):
-    """A tiny gated predictor trained for a few epochs on the per-scene-noise observation."""
+    """A tiny gated predictor (scale-free features, map dropout) trained for a few epochs on
+    the `varied` observation with its Σ_true."""
+    model = _cfg(embed_dim=32, num_heads=4, map_embed_dim=32, map_rank=6,
+                 map_uncertainty="correlations", map_dropout=0.1)  # fmt: skip
     cfg = PredictorRunConfig(
-        model=_cfg(embed_dim=32, num_heads=4, map_embed_dim=32, map_rank=6),
+        model=model,
         train=PredictorTrainConfig(epochs=4, batch_size=8, warmup_steps=10, num_threads=1),
     )
     out = tmp_path_factory.mktemp("gate-run")
