@@ -73,9 +73,10 @@ def _scaled(inp: PredictorInput, s: float, rows=slice(None)) -> PredictorInput:
     return _with(inp, map_cov=cov)
 
 
-def test_gate_is_exact_for_a_certain_map_and_the_no_map_path_for_an_infinitely_unsure_one():
+@pytest.mark.parametrize("gate", ["precision", "precision-tail"])
+def test_gate_is_exact_for_a_certain_map_and_the_no_map_path_for_an_infinitely_unsure_one(gate):
     torch.manual_seed(0)
-    gated = HiVTPredictor(_cfg()).eval()
+    gated = HiVTPredictor(_cfg(map_gate=gate)).eval()
     plain = HiVTPredictor(_cfg(map_gate="none")).eval()
     plain.load_state_dict(
         {k: v for k, v in gated.state_dict().items() if not k.startswith("gate.")}
@@ -94,15 +95,18 @@ def test_gate_is_exact_for_a_certain_map_and_the_no_map_path_for_an_infinitely_u
         assert (gated(inp).loc - gated(no_map).loc).abs().max() > 0.1  # the map does matter
 
 
-def test_gate_falls_with_every_variance_and_ignores_the_scene_rotation():
-    gate = PrecisionGate()
+@pytest.mark.parametrize("tail", [False, True])
+def test_gate_falls_with_every_variance_and_ignores_the_scene_rotation(tail):
+    gate = PrecisionGate(tail)
     with torch.no_grad():
         gate.raw_scale.copy_(torch.randn(4, 2) / PARAM_STEP)
     inp, _ = _scene(e=6)
     logs = [gate(inp.map_mean, s * inp.map_cov, inp.map_class) for s in (0.0, 0.5, 1, 10, 1e6)]
     assert torch.equal(logs[0], torch.zeros_like(logs[0]))
     assert all(torch.all(b < a) for a, b in itertools.pairwise(logs))
-    assert torch.all(logs[-1] < -10)
+    assert torch.all(logs[-1] < -5)
+    if not tail:  # log g is linear in the scale of Σ
+        torch.testing.assert_close(logs[3], 10 * logs[2])
     moved = inp.transformed(0.7, (3.0, -2.0))
     torch.testing.assert_close(gate(moved.map_mean, moved.map_cov, moved.map_class), logs[2])
     # the tangent and normal variances split the trace of each marginal

@@ -18,7 +18,7 @@ _ENCODER_UNCERTAINTY = {
 CONFIDENCE_MODES = ("film", "concat", "none")
 # How an element's covariance can take its influence away (`gate`): not at all, or by its
 # precision — a log-gate on its agent–map attention logit that tends to −∞ as Σ grows.
-MAP_GATES = ("none", "precision")
+MAP_GATES = ("none", "precision", "precision-tail")
 
 
 @dataclass(frozen=True)
@@ -50,10 +50,12 @@ class PredictorConfig:
     lane_anchor: give each agent its lane-following path at its speed (`anchors`), read off
         the map, which every decoder mode may follow through a learned gate.
     map_gate: "none", or "precision" (`gate`): each element's agent–map attention logit gets
-        log g = −p·log(1 + u), u a learned precision-weighted mean of its points' tangent and
-        normal variances, so an element whose Σ grows loses its influence (g → 0), a certain
-        one (Σ = 0) keeps it exactly; the lane anchor is weighted by the gates of the lines it
-        follows. With every element gated out the network is its own no-map path.
+        log g = −u, u a learned precision-weighted mean of its points' tangent and normal
+        variances, so an element whose Σ grows loses its influence (g → 0), a certain one
+        (Σ = 0) keeps it exactly; the forecast mixes the forecasts with and without the lane
+        anchor by the mean gate w of the lines it follows. With every element gated out the
+        network is its own no-map path.
+        "precision-tail": log g = −p·log(1 + u), heavy-tailed (the first version).
     map_dropout: probability that a training keyframe is shown without its map (no elements,
         no anchors), so that the network's no-map path — where a precision gate takes it as
         Σ grows — is trained too; 0 in evaluation always.

@@ -6,18 +6,26 @@ tangent and normal variances of the point's 2 × 2 marginal C_i are v_t,i = t_i�
 v_n,i = n_iᵀ C_i n_i (m²). They are functions of Σ alone (not of the gauge of a low-rank
 factor) and do not change when the scene is rotated. The element's gate is
 
-    u_e = mean_i (a_c · v_t,i + b_c · v_n,i),      log g_e = −p · log(1 + u_e)
+    u_e = mean_i (a_c · v_t,i + b_c · v_n,i),      log g_e = −u_e
 
-with a_c, b_c > 0 (m⁻², per class, learned in log space) and p > 0 (learned through a
-softplus): g_e = 1 exactly at Σ = 0, g_e does not grow when any variance grows, and
-g_e → 0 as Σ → ∞ (Σ·s gives log g_e ≈ −p · log s for large s). Training sets the scales,
-i.e. how much a given variance is trusted.
+with a_c, b_c > 0 (m⁻², per class, learned in log space): g_e = 1 exactly at Σ = 0, g_e does
+not grow when any variance grows, and g_e → 0 as Σ → ∞, exponentially (a Gaussian likelihood
+factor in the variance, g = exp(−v/τ²)): scaling Σ by s scales log g_e by s, so an element
+that the gate dims at all at s = 1 is removed at s = 100. Training sets the scales, i.e. how
+much a given variance is trusted. `tail = True` ("precision-tail", the first version) has
+log g_e = −p · log(1 + u_e) with p > 0 learned too: heavy-tailed, so that a trained gate
+(p ≈ 0.5) still keeps a tenth of an element's weight at Σ × 100 — not removed, and the
+tens of elements of a keyframe then still outweigh the no-map token (see docs/prediction.md).
 
 The predictor adds log g_e to element e's agent–map attention logit, the "no map" token's
-staying 0, so its attention weight is ∝ g_e · exp(score_e): with every g_e → 0 the attention
-returns the no-map token alone, which is the network's own no-map path. A lane anchor is
-weighted by the mean gate of the lines it follows (`anchor_weight`), so that it fades out
-with them: no anchor at all is what the network sees without a map.
+staying 0, so its attention weight is ∝ g_e · exp(score_e): an element whose g_e → 0 is
+removed, and with every g_e → 0 the attention returns the no-map token alone. The lane
+anchor, through which the map reaches the forecast most directly, has the weight w = the mean
+gate of the lines it follows (`anchor_weight`), and the forecast is the mixture, with weights w
+and 1 − w, of the forecasts with and without the anchor, cut to its K most probable modes
+(`model.HiVTPredictor`): a half-trusted anchor is never half followed, and w = 0 is exactly
+the network without it. So as Σ → ∞ the network becomes its own no-map path — which map
+dropout (`PredictorConfig.map_dropout`) trains.
 """
 
 from __future__ import annotations
@@ -72,15 +80,16 @@ PARAM_STEP = 20.0
 
 
 class PrecisionGate(nn.Module):
-    """log g_e of every map element (see the module docstring)."""
+    """log g_e of every map element (see the module docstring); tail: the heavy-tailed form."""
 
-    def __init__(self) -> None:
+    def __init__(self, tail: bool = False) -> None:
         super().__init__()
+        self.tail = tail
         # log a_c, log b_c in log m⁻² (/ PARAM_STEP): 0 is a scale of 1 m⁻² (a 1 m standard
-        # deviation halves the gate at p = 1).
+        # deviation in both directions gives g = e⁻², a 0.3 m one g = 0.83).
         self.raw_scale = nn.Parameter(torch.zeros(NUM_CLASSES, 2))
-        # softplus⁻¹(1) / PARAM_STEP: p = 1 at initialisation
-        self.raw_power = nn.Parameter(torch.tensor(math.log(math.e - 1.0) / PARAM_STEP))
+        if tail:  # softplus⁻¹(1) / PARAM_STEP: p = 1 at initialisation
+            self.raw_power = nn.Parameter(torch.tensor(math.log(math.e - 1.0) / PARAM_STEP))
 
     @property
     def log_scale(self) -> torch.Tensor:
@@ -89,6 +98,7 @@ class PrecisionGate(nn.Module):
 
     @property
     def power(self) -> torch.Tensor:
+        """p of the heavy-tailed form."""
         return F.softplus(PARAM_STEP * self.raw_power)
 
     def forward(self, mean: torch.Tensor, cov: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
@@ -98,7 +108,7 @@ class PrecisionGate(nn.Module):
         scale = self.log_scale.exp()[classes.clamp(0, NUM_CLASSES - 1)]  # (B, E, 2)
         # variances cannot be negative; rounding in a marginal may make them slightly so
         u = scale[..., 0] * v_t.clamp_min(0).mean(-1) + scale[..., 1] * v_n.clamp_min(0).mean(-1)
-        return -self.power * torch.log1p(u)
+        return -self.power * torch.log1p(u) if self.tail else -u
 
 
 def anchor_weight(log_gate: torch.Tensor, lines: torch.Tensor | None) -> torch.Tensor | float:

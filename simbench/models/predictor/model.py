@@ -328,7 +328,8 @@ class HiVTPredictor(nn.Module):
         pooled = cfg.map_encoder == "pooled"
         self.map_encoder = MapPointEncoder(cfg) if pooled else SegmentMapEncoder(cfg)
         self.null_map = nn.Parameter(torch.zeros(d))
-        self.gate = PrecisionGate() if cfg.map_gate == "precision" else None
+        gated = cfg.map_gate != "none"
+        self.gate = PrecisionGate(tail=cfg.map_gate == "precision-tail") if gated else None
         self.al = _FeatureAttention(d, cfg.num_heads, cfg.dropout)
         self.edge = _mlp(4, d)
         self.node_norm = nn.ModuleList(nn.LayerNorm(d) for _ in range(cfg.global_layers))
@@ -411,26 +412,52 @@ class HiVTPredictor(nn.Module):
         for norm, layer in zip(self.node_norm, self.global_layers):
             h = layer(h, norm(h)[:, None] + edges, g_ok)
 
-        anchor = None
-        if cfg.lane_anchor:  # the lane-following path in each agent's frame, or zeros
-            f = cfg.future_steps
-            anchor = h.new_zeros(b, a, f, 2)
-            weight = h.new_zeros(b, a)  # 1 with an anchor, 0 without; gated below
-            if inp.lane_anchor is not None and inp.lane_anchor_valid is not None:
-                weight = inp.lane_anchor_valid.to(h.dtype)
-                if log_gate is not None:  # an anchor fades out with the lines it follows
-                    weight = weight * anchor_weight(log_gate, inp.lane_anchor_elements)
-                rel = inp.lane_anchor[:, :, :f] - origin[:, :, None]
-                anchor = local(rel, ci, si) * weight[..., None, None]
-            okf = weight[..., None]
-            h = h + self.anchor_embed(torch.cat([anchor.reshape(b, a, -1) * 0.1, okf], -1))
+        if not cfg.lane_anchor:
+            loc, scale, logits = self._decode(h, None, None)
+            return Forecast(loc, scale.cumsum(-2), logits, origin, inp.heading)
+        # the lane-following path in each agent's frame (zeros without one)
+        f = cfg.future_steps
+        anchor, ok = h.new_zeros(b, a, f, 2), h.new_zeros(b, a)
+        if inp.lane_anchor is not None and inp.lane_anchor_valid is not None:
+            ok = inp.lane_anchor_valid.to(h.dtype)
+            rel = inp.lane_anchor[:, :, :f] - origin[:, :, None]
+            anchor = local(rel, ci, si) * ok[..., None, None]
+        if log_gate is None:
+            loc, scale, logits = self._decode(h, anchor, ok)
+            return Forecast(loc, scale.cumsum(-2), logits, origin, inp.heading)
+        # Gated: the forecast is the mixture, with weights w and 1 − w (w the mean gate of the
+        # anchor's lines), of the forecasts with and without the anchor, reduced to its K most
+        # probable modes (in mode order): w = 1 gives the anchored forecast, w = 0 exactly the
+        # anchor-less one, and in between the modes of both, never a half-followed anchor.
+        w = ok * anchor_weight(log_gate, inp.lane_anchor_elements)
+        with_anchor = self._decode(h, anchor, ok)
+        without = self._decode(h, torch.zeros_like(anchor), torch.zeros_like(ok))
+        inf = torch.tensor(float("-inf"), dtype=h.dtype, device=h.device)
+        log_w = torch.where(w > 0, torch.log(w.clamp_min(1e-30)), inf)[..., None]
+        log_not = torch.where(w < 1, torch.log((1 - w).clamp_min(1e-30)), inf)[..., None]
+        mixed = torch.cat([with_anchor[2] + log_w, without[2] + log_not], -1)  # (B, A, 2K)
+        keep = mixed.topk(cfg.num_modes, -1).indices.sort(-1).values  # (B, A, K)
+        logits = mixed.gather(-1, keep)
+        pick = keep[..., None, None].expand(-1, -1, -1, f, 2)
+        loc = torch.cat([with_anchor[0], without[0]], 2).gather(2, pick)
+        scale = torch.cat([with_anchor[1], without[1]], 2).gather(2, pick)
+        return Forecast(loc, scale.cumsum(-2), logits, origin, inp.heading)
 
-        # Multimodal decoder.
+    def _decode(
+        self, h: torch.Tensor, anchor: torch.Tensor | None, ok: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """K-mode mode means (B, A, K, F, 2), per-step scales before their cumulative sum and
+        logits (B, A, K) from agent tokens h (B, A, D) and, with the lane anchor, the anchor
+        (B, A, F, 2) in each agent's frame (zero without one) and its weight ok (B, A)."""
+        cfg = self.cfg
+        b, a = h.shape[:2]
+        if anchor is not None and ok is not None:
+            emb = torch.cat([anchor.reshape(b, a, -1) * 0.1, ok[..., None]], -1)
+            h = h + self.anchor_embed(emb)
         k = cfg.num_modes
         z = torch.cat([h[:, :, None].expand(b, a, k, -1), self.mode_embed.expand(b, a, k, -1)], -1)
         loc = self.loc_head(z).reshape(b, a, k, cfg.future_steps, 2).cumsum(-2)
         if anchor is not None:  # each mode follows the anchor as much as its gate says
             loc = loc + torch.sigmoid(self.anchor_gate(z))[..., None] * anchor[:, :, None]
         scale = F.softplus(self.scale_head(z)).reshape(b, a, k, cfg.future_steps, 2) + 1e-3
-        logits = self.logit_head(z)[..., 0]
-        return Forecast(loc, scale.cumsum(-2), logits, origin, inp.heading)
+        return loc, scale, self.logit_head(z)[..., 0]
