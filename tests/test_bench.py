@@ -25,7 +25,10 @@ from simbench.errors import ConfigError, DataError, InputFileError
 
 
 def run_cli(args: list[str], capsys) -> tuple[int, str]:
-    code = main(args)
+    try:
+        code = main(args)
+    except SystemExit as stop:  # refused by the argument parser itself
+        code = stop.code
     return code, capsys.readouterr().err
 
 
@@ -321,7 +324,7 @@ def test_cli_unwritable_out(capsys, tmp_path: Path) -> None:
     (tmp_path / "file").write_text("x")
     out = tmp_path / "file" / "bench"
     code, err = run_cli(["bench", "--preset", "test", "--out", str(out)], capsys)
-    assert_one_line_error(code, err, "not writable")
+    assert_one_line_error(code, err, "is below the file")
 
 
 def test_cli_missing_reference_for_quick(capsys, tmp_path: Path) -> None:
@@ -336,7 +339,7 @@ def test_cli_bad_seed_and_device(capsys, tmp_path: Path) -> None:
     code, err = run_cli(
         ["bench", "--preset", "test", "--seed", "-1", "--out", str(tmp_path)], capsys
     )
-    assert_one_line_error(code, err, "--seed must be >= 0")
+    assert_one_line_error(code, err, "--seed: must be an integer >= 0")
     code, err = run_cli(
         ["bench", "--preset", "test", "--device", "tpu9", "--out", str(tmp_path / "d")], capsys
     )

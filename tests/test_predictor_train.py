@@ -215,8 +215,12 @@ def test_mismatched_maps_are_one_line_errors(ws: Path, capsys) -> None:
     ):  # fmt: skip
         assert message in one_line_error(capsys, "train", "predictor", *args)
     assert "not a finished predictor run" in one_line_error(capsys, "eval", "predictor", ws)
-    err = one_line_error(capsys, "train", "predictor", *p, "--maps", "gt", "--epochs", "0")
-    assert "train.epochs" in err
+    # an out-of-range count is refused by the argument parser itself (usage + one error line)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        cli("train", "predictor", *p, "--maps", "gt", "--epochs", "0")
+    assert stop.value.code == 2
+    assert "--epochs: must be an integer in [1, 100000], got 0" in capsys.readouterr().err
 
 
 def _rewrite(src: Path, dst: Path, edit) -> Path:

@@ -198,7 +198,7 @@ class PredictorForecaster(Forecaster):
             )
         self.rank = mc.map_rank
         self.max_agents = mc.max_agents
-        self.invariant = mc.map_uncertainty == "invariant"
+        self.invariant = mc.reads_invariant
         self.anchors = mc.lane_anchor
 
     @classmethod
@@ -229,16 +229,19 @@ class PredictorForecaster(Forecaster):
             d = np.maximum(var - (rows**2).sum(-1), 0.0)
             out["map_invariant"] = t(pad(invariant_features_lowrank(m.mean, rows, d)))
         if self.anchors:
-            path, ok = batch_anchors(
+            path, ok, lines = batch_anchors(
                 history.position[:a1],
                 history.valid[:a1],
                 history.heading[:a1],
                 m.mean,
                 m.classes,
                 self.future_steps,
+                with_elements=True,
             )
             out["lane_anchor"] = t(path)
             out["lane_anchor_valid"] = t(ok, self._torch.bool)
+            # the element rows each anchor follows, so a precision gate can fade the anchor
+            out["lane_anchor_elements"] = t(lines, self._torch.long)
         return out
 
     def forecast(self, history: AgentHistory, map_estimate: MapEstimate) -> ForecastArrays:
@@ -328,6 +331,13 @@ def stack_inputs(scenes: Sequence[PredictorInput]) -> PredictorInput:
         parts = [getattr(s, f.name) for s in scenes]
         if parts[0] is None:
             stacked[f.name] = None
+            continue
+        if f.name == "lane_anchor_elements":  # (1, A, L) rows, −1 padded along A and L
+            shape = [max(p.shape[d] for p in parts) for d in (1, 2)]
+            padded = [p.new_full((1, *shape), -1) for p in parts]
+            for out, p in zip(padded, parts):
+                out[:, : p.shape[1], : p.shape[2]] = p
+            stacked[f.name] = torch.cat(padded, 0)
             continue
         width = max(p.shape[1] for p in parts)
         padded = []
