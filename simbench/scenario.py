@@ -19,10 +19,11 @@ from typing import Any
 
 from simbench.config import check_range, from_dict, load_toml, replace
 from simbench.errors import ConfigError
+from simbench.resources import scenarios_dir
 from simbench.roads.patch import BevRange
 from simbench.roads.source import road_source_path_params
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = scenarios_dir()
 DEFAULT_SCENARIO = "correlated"
 
 
@@ -129,7 +130,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario") -> Scenario
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
-    """A path to a TOML file, or the name of a built-in scenario in `scenarios/`."""
+    """A path to a TOML file, or the name of a built-in scenario (`simbench.resources`)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p

@@ -28,11 +28,22 @@ ROOT = Path(simbench.__file__).resolve().parent
 # Bottom up; a layer is a set of top-level modules and packages (`simbench.<name>`).
 LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
     # Top-level helpers that import nothing of simbench but each other: errors, config and
-    # registries, atomic files, frames, executors (process pools, Ray), CLI argument types.
+    # registries, atomic files, frames, executors (process pools, Ray), CLI argument types, the
+    # package data (scenarios, model configs, reference models).
     (
         "foundation",
         frozenset(
-            {"simbench", "errors", "config", "registry", "io", "geometry", "executors", "cli_args"}
+            {
+                "simbench",
+                "errors",
+                "config",
+                "registry",
+                "io",
+                "geometry",
+                "executors",
+                "cli_args",
+                "resources",
+            }
         ),
     ),
     ("roads, uncertainty", frozenset({"roads", "uncertainty"})),

@@ -2,6 +2,7 @@
 
     simbench bench [--preset quick|default|paper] [--out DIR] [--seed S]
     simbench bench --preset quick --make-reference     # (re)make models/reference/quick/
+    simbench bench --preset quick --stop-after data/val  # the stages up to data/val only
 
 Stages (resumable; see `simbench.bench.runner`): generate the datasets, train the mappers
 (det, iid-laplace, lrpd) and predictors (gt, det, iid-laplace, lrpd) or load the reference
@@ -42,11 +43,17 @@ def _bench(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.quiet,
         executor=args.executor,
+        stop_after=args.stop_after,
     )
     minutes = (time.perf_counter() - tic) / 60
+    where = (
+        f"stopped after {args.stop_after}"
+        if args.stop_after is not None
+        else f"report in {result.out / 'report'}/report.md"
+    )
     print(
         f"bench {args.preset}: {len(result.ran)} stages run, {len(result.skipped)} already done, "
-        f"{minutes:.1f} min; report in {result.out / 'report'}/report.md",
+        f"{minutes:.1f} min; {where}",
         file=sys.stderr,
     )
     for path in result.references:
@@ -89,6 +96,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default="local",
         help="how datasets and closed-loop episodes run: local processes or Ray tasks "
         "($RAY_ADDRESS, else a local Ray instance); results identical (default %(default)s)",
+    )
+    p.add_argument(
+        "--stop-after",
+        metavar="STAGE",
+        help="run the stages up to and including STAGE (a name as the progress lines print "
+        "it, e.g. mapper/det), then stop without a report; a later run resumes",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_bench)

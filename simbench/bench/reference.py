@@ -29,8 +29,9 @@ from simbench import __version__
 from simbench.bench.journal import spec_hash
 from simbench.errors import DataError, InputFileError, SimbenchError
 from simbench.io import atomic_write_bytes, atomic_write_json
+from simbench.resources import reference_root
 
-REFERENCE_ROOT = Path(__file__).resolve().parents[2] / "models" / "reference"
+REFERENCE_ROOT = reference_root()
 REFERENCE_FILE = "reference.json"
 CARD_FILE = "MODEL_CARD.md"
 WEIGHTS = "model.safetensors"

@@ -473,6 +473,7 @@ def run_bench(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     executor: str = "local",
+    stop_after: str | None = None,
 ) -> BenchResult:
     """Run (or resume) the bench of `preset` in `out` with root `seed`; returns the report.
 
@@ -481,6 +482,8 @@ def run_bench(
     `reference_root/<preset>/` with model cards. device: torch device of the mappers.
     executor: "local" or "ray" (``$RAY_ADDRESS``, else a local Ray instance) for dataset
     generation and closed-loop episodes, `simbench.executors`; the results do not depend on it.
+    stop_after: the name of a stage (as in the module docstring, e.g. "mapper/det"): run the
+    plan up to and including it, then return with an empty report (a later run resumes).
     Raises `SimbenchError` for an unknown preset, an unwritable or foreign out directory, a
     journal of another preset or seed, and a missing (where required) or mismatched reference.
     """
@@ -496,17 +499,26 @@ def run_bench(
     reference_root = Path(reference_root)
     # Planning checks the reference checkpoints before anything touches the disk.
     plan = BenchPlan(p, out, int(seed), device, make_reference, reference_root, progress, executor)
+    if stop_after is not None and stop_after not in plan.stages:
+        raise ConfigError(
+            f"--stop-after {stop_after!r} is no stage of preset {p.name!r}; its stages: "
+            f"{', '.join(plan.stages)}"
+        )
+    if stop_after is not None and make_reference:
+        raise ConfigError("--stop-after and --make-reference exclude each other")
     with locked(out):
         journal = StageJournal.open(out, {"preset": p.name, "seed": int(seed)})
         result = BenchResult(out=out, report={})
         threads = torch.get_num_threads()
         torch.set_num_threads(p.threads)
         try:
-            _run_stages(plan, journal, result, log)
+            _run_stages(plan, journal, result, log, stop_after)
             if make_reference:
                 result.references = _write_references(plan, reference_root, seed)
         finally:
             torch.set_num_threads(threads)
+    if stop_after is not None:
+        return result
     from simbench.bench.report import load_report
 
     result.report = load_report(plan.path("report"))
@@ -514,23 +526,41 @@ def run_bench(
 
 
 def _run_stages(
-    plan: BenchPlan, journal: StageJournal, result: BenchResult, log: Callable[[str], None]
+    plan: BenchPlan,
+    journal: StageJournal,
+    result: BenchResult,
+    log: Callable[[str], None],
+    stop_after: str | None = None,
 ) -> None:
-    """Run every stage of `plan` that the journal does not record as done, in order."""
+    """Run every stage of `plan` that the journal does not record as done, in order, up to
+    and including `stop_after` (all of them when None)."""
     digests = plan.digests()
     for name, stage in plan.stages.items():
         digest = digests[name]
         if journal.is_done(name, digest, stage.output):
             result.skipped.append(name)
-            continue
-        log(f"bench: {name} ...")
-        work = journal.begin(name, digest, stage.resumable)
-        tic = time.perf_counter()
-        summary = stage.run(work)
-        summary["seconds"] = round(time.perf_counter() - tic, 1)
-        journal.finish(name, digest, stage.output, summary)
-        result.ran.append(name)
+        else:
+            _run_stage(name, stage, digest, journal, result, log)
+        if name == stop_after:
+            break
     journal.tidy()
+
+
+def _run_stage(
+    name: str,
+    stage: Stage,
+    digest: str,
+    journal: StageJournal,
+    result: BenchResult,
+    log: Callable[[str], None],
+) -> None:
+    log(f"bench: {name} ...")
+    work = journal.begin(name, digest, stage.resumable)
+    tic = time.perf_counter()
+    summary = stage.run(work)
+    summary["seconds"] = round(time.perf_counter() - tic, 1)
+    journal.finish(name, digest, stage.output, summary)
+    result.ran.append(name)
 
 
 def _write_references(plan: BenchPlan, root: Path, seed: int) -> list[Path]:

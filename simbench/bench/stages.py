@@ -2,8 +2,9 @@
 
 Each function does one stage's work through the components' Python APIs and writes only to
 the `work` path it is given (the runner renames it into place, see `simbench.bench.journal`).
-Each returns a small JSON summary for the journal. Configs are built from the repository's
-model TOMLs plus the preset's overrides (`mapper_config`, `predictor_config`).
+Each returns a small JSON summary for the journal. Configs are built from the model TOMLs
+simbench ships (`simbench.resources.models_dir`) plus the preset's overrides
+(`mapper_config`, `predictor_config`).
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ from simbench.config import from_dict, replace, to_dict
 from simbench.io import atomic_write_json
 from simbench.models.mapper.config import MapperConfig, load_mapper_config, mapper_config_from_dict
 from simbench.models.predictor.run import PredictorRunConfig, load_predictor_config
+from simbench.resources import models_dir
 from simbench.scenario import Scenario, load_scenario
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+MODELS_DIR = models_dir()
 
 
 def derive_seed(seed: int, label: str) -> int:
