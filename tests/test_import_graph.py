@@ -29,7 +29,7 @@ ROOT = Path(simbench.__file__).resolve().parent
 LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
     # Top-level helpers that import nothing of simbench but each other: errors, config and
     # registries, atomic files, frames, executors (process pools, Ray), CLI argument types, the
-    # package data (scenarios, model configs, reference models).
+    # package data (scenarios, model configs, reference models), the SUMO installation.
     (
         "foundation",
         frozenset(
@@ -43,6 +43,7 @@ LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
                 "executors",
                 "cli_args",
                 "resources",
+                "sumo_install",
             }
         ),
     ),

@@ -14,7 +14,6 @@ Randomness comes only from the build's rng: the same seed gives the same plain X
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,11 +22,12 @@ from typing import Any
 import numpy as np
 
 from simbench.config import check_range, to_dict
-from simbench.errors import ConfigError, MissingDependencyError, SimbenchError
+from simbench.errors import ConfigError, SimbenchError
 from simbench.io import atomic_write_bytes
 from simbench.roads.blocks import BLOCK_TYPES, Grammar, PlainNetwork, grow
 from simbench.roads.source import ROAD_SOURCES, RoadBuild, RoadSource
 from simbench.roads.sumo_net import read_net
+from simbench.sumo_install import sumo_tool
 
 NETCONVERT_TIMEOUT_S = 120.0
 NETCONVERT_OPTIONS: tuple[str, ...] = (
@@ -122,22 +122,6 @@ def _checked_pair(key: str, pair: Any, lo: float, hi: float, lo_open: bool) -> t
     return tuple(pair)
 
 
-def netconvert_binary() -> str:
-    """Path of SUMO's netconvert: $SUMO_HOME/bin of the `eclipse-sumo` package, else PATH."""
-    try:
-        import sumo
-
-        candidate = Path(sumo.SUMO_HOME) / "bin" / "netconvert"
-        if candidate.is_file():
-            return str(candidate)
-    except ImportError:
-        pass
-    found = shutil.which("netconvert")
-    if found is None:
-        raise MissingDependencyError("netconvert not found: pip install eclipse-sumo")
-    return found
-
-
 def run_netconvert(
     inputs: dict[str, Path],
     out_file: Path,
@@ -152,7 +136,7 @@ def run_netconvert(
     """
     workdir = out_file.parent
     tmp = workdir / f".{out_file.name}.netconvert"
-    cmd = [netconvert_binary()]
+    cmd = [sumo_tool("netconvert")]
     for option, path in inputs.items():
         cmd += [f"--{option}", path.name]
     cmd += [*options, "--seed", str(seed), "--output-file", tmp.name]
@@ -272,7 +256,6 @@ def write_plain_xml(network: PlainNetwork, workdir: Path, stem: str) -> dict[str
 __all__ = [
     "ProceduralRoadConfig",
     "ProceduralRoadSource",
-    "netconvert_binary",
     "run_netconvert",
     "write_plain_xml",
 ]

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
-import shutil
 import subprocess
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -20,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from simbench.config import check_choice, check_range
-from simbench.errors import ConfigError, InputFileError, MissingDependencyError
+from simbench.errors import ConfigError, InputFileError
 from simbench.roads.source import ROAD_SOURCES, RoadBuild, RoadSource
 from simbench.roads.sumo_net import read_net
 from simbench.roads.types import RoadMap
+from simbench.sumo_install import sumo_tool
 
 GENERATORS = ("grid", "spider", "random", "file")
 JUNCTION_TYPES = (
@@ -113,27 +112,6 @@ class SumoRoadConfig:
             raise ConfigError(f"{p}.crossings = true needs {p}.sidewalks = true")
 
 
-def netgenerate_binary() -> str:
-    """Path of the netgenerate executable: $SUMO_HOME/bin, the `sumo` package, then PATH."""
-    homes = [os.environ.get("SUMO_HOME", "")]
-    try:
-        import sumo
-
-        homes.append(sumo.SUMO_HOME)
-    except ImportError:
-        pass
-    for home in homes:
-        candidate = Path(home) / "bin" / "netgenerate" if home else None
-        if candidate is not None and candidate.is_file() and os.access(candidate, os.X_OK):
-            return str(candidate)
-    found = shutil.which("netgenerate")
-    if found is None:
-        raise MissingDependencyError(
-            "netgenerate not found: pip install eclipse-sumo, or set SUMO_HOME"
-        )
-    return found
-
-
 def netgenerate_args(config: SumoRoadConfig, seed: int) -> list[str]:
     """The netgenerate options (without binary and output file) for `config`."""
     c = config
@@ -194,7 +172,7 @@ def netgenerate_args(config: SumoRoadConfig, seed: int) -> list[str]:
 def run_netgenerate(config: SumoRoadConfig, out_file: Path, seed: int) -> None:
     """Write the network of `config` to `out_file`; failures raise `ConfigError`."""
     cmd = [
-        netgenerate_binary(),
+        sumo_tool("netgenerate"),
         *netgenerate_args(config, seed),
         "--output-file",
         str(out_file),

@@ -39,6 +39,7 @@ from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
 from simbench.traffic.density import ALONE_WARN_S, in_patch
 from simbench.traffic.scene import AgentType, Scene, Tracks
+from simbench.traffic.sumo_connection import sumo_command
 from simbench.traffic.sumo_demand import (
     LONG_TRIP_LEAD_S,
     LONG_TRIP_MARGIN,
@@ -142,25 +143,14 @@ class SumoTrafficBackend(TrafficBackend):
         seed = int(rng.integers(0, 2**31 - 1))
         warmup = round(c.warmup_s / STEP_LENGTH)
         steps = round(c.duration_s / STEP_LENGTH)
-        cmd = [
-            "sumo",
-            "--net-file",
-            str(net),
-            "--step-length",
-            f"{STEP_LENGTH}",
-            "--seed",
-            str(seed),
-            "--time-to-teleport",
-            f"{c.time_to_teleport:g}",
-            "--lanechange.duration",
-            f"{c.lane_change_duration:g}",
-            "--no-step-log",
-            "true",
-            "--no-warnings",
-            "true",
-            "--duration-log.disable",
-            "true",
-        ]
+        cmd = sumo_command(
+            net,
+            step_length=STEP_LENGTH,
+            seed=seed,
+            time_to_teleport=c.time_to_teleport,
+            lane_change_duration=c.lane_change_duration,
+            collision_action="teleport",  # SUMO's default; the scene metadata counts them
+        )
         try:
             ls.start(cmd)
         except ls.TraCIException as exc:

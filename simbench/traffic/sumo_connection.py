@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import shutil
 import subprocess
 import tempfile
 import time
@@ -25,8 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from simbench.errors import ConfigError, MissingDependencyError, SimbenchError
+from simbench.sumo_install import sumo_env, sumo_tool
 
 SUMO_INTERFACES = ("libsumo", "traci")
+# SUMO's --collision.action values (its default is "teleport").
+COLLISION_ACTIONS = ("none", "warn", "teleport", "remove")
 # Seconds a TraCI call may wait for SUMO (one step of a large network takes milliseconds).
 TRACI_TIMEOUT_S = 60.0
 # Seconds `close` waits for the SUMO child to exit before killing it.
@@ -120,7 +122,7 @@ class TraciConnection(SumoConnection):
         # OSError: the socket timed out or broke (SUMO hung or died between calls).
         self.errors = (traci.TraCIException, traci.FatalTraCIError, OSError)
         self._process: subprocess.Popen[bytes] | None = None
-        self._conn = _launch([sumo_binary(), *cmd[1:]])
+        self._conn = _launch([sumo_tool("sumo"), *cmd[1:]])
         self._process = self._conn._process
         self._conn._socket.settimeout(TRACI_TIMEOUT_S)  # traci sets none
         self.vehicle, self.lane, self.route = self._conn.vehicle, self._conn.lane, self._conn.route
@@ -178,7 +180,7 @@ def _launch(cmd: list[str]) -> Any:
                 [*cmd, "--remote-port", str(port)],
                 stdout=subprocess.DEVNULL,
                 stderr=err,
-                env=_sumo_env(),
+                env=sumo_env(),
             )
             conn = None
             while conn is None and process.poll() is None:
@@ -222,19 +224,6 @@ def _error_line(err: Any, returncode: int) -> str:
     return lines[-1] if lines else f"SUMO exited with status {returncode}"
 
 
-def _sumo_env() -> dict[str, str]:
-    """The environment of a SUMO child: SUMO_HOME set (XML validation needs it)."""
-    env = dict(os.environ)
-    if "SUMO_HOME" not in env:
-        try:
-            import sumo
-
-            env["SUMO_HOME"] = str(sumo.SUMO_HOME)
-        except ImportError:
-            pass
-    return env
-
-
 def _forget(conn: Any) -> None:
     """Drop `conn` from traci's connection table (close() skips it when SUMO died first)."""
     from traci import connection
@@ -242,6 +231,48 @@ def _forget(conn: Any) -> None:
     label = conn.getLabel()
     if connection.has(label):
         del connection._connections[label]
+
+
+def sumo_command(
+    net: str | Path,
+    *,
+    step_length: float,
+    seed: int,
+    time_to_teleport: float,
+    lane_change_duration: float,
+    collision_action: str,
+) -> list[str]:
+    """The command line (``["sumo", options...]``) of one SUMO run on network file `net`.
+
+    step_length, time_to_teleport, lane_change_duration: seconds. collision_action: SUMO's
+    ``--collision.action`` (`COLLISION_ACTIONS`), which each caller states: the scene
+    recorder keeps SUMO's default "teleport" (a colliding vehicle jumps ahead; the scene's
+    metadata counts the collision), the closed-loop env "none" (it scores contacts itself,
+    and no vehicle may vanish around the ego).
+    """
+    if collision_action not in COLLISION_ACTIONS:
+        raise ValueError(f"collision_action must be one of {COLLISION_ACTIONS}")
+    return [
+        "sumo",
+        "--net-file",
+        str(net),
+        "--step-length",
+        f"{step_length}",
+        "--seed",
+        str(int(seed)),
+        "--time-to-teleport",
+        f"{time_to_teleport:g}",
+        "--lanechange.duration",
+        f"{lane_change_duration:g}",
+        "--collision.action",
+        collision_action,
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--duration-log.disable",
+        "true",
+    ]
 
 
 def start_sumo(interface: str, cmd: list[str]) -> SumoConnection:
@@ -258,23 +289,8 @@ def libsumo_module() -> Any:
     return libsumo
 
 
-def sumo_binary() -> str:
-    """Path of the ``sumo`` binary: $SUMO_HOME/bin of the `eclipse-sumo` package, else PATH."""
-    try:
-        import sumo
-
-        candidate = Path(sumo.SUMO_HOME) / "bin" / "sumo"
-        if candidate.is_file():
-            return str(candidate)
-    except ImportError:
-        pass
-    found = shutil.which("sumo")
-    if found is None:
-        raise MissingDependencyError("the sumo binary was not found: pip install eclipse-sumo")
-    return found
-
-
 __all__ = [
+    "COLLISION_ACTIONS",
     "SUMO_INTERFACES",
     "TRACI_TIMEOUT_S",
     "LibsumoConnection",
@@ -284,5 +300,5 @@ __all__ = [
     "check_interface",
     "libsumo_module",
     "start_sumo",
-    "sumo_binary",
+    "sumo_command",
 ]

@@ -56,6 +56,7 @@ from simbench.traffic.sumo_connection import (
     check_interface,
     libsumo_module,
     start_sumo,
+    sumo_command,
 )
 from simbench.traffic.sumo_demand import (
     ROUTE_TRIES,
@@ -205,27 +206,14 @@ class SumoBackend(SimBackend):
         this draw cannot start an episode, so that the next draw continues the same stream."""
         global _ACTIVE
         cfg: SumoEnvConfig = self.config
-        cmd = [
-            "sumo",
-            "--net-file",
-            str(net),
-            "--step-length",
-            f"{DT}",
-            "--seed",
-            str(int(rng.integers(0, 2**31 - 1))),
-            "--time-to-teleport",
-            f"{cfg.time_to_teleport:g}",
-            "--lanechange.duration",
-            f"{cfg.lane_change_duration:g}",
-            "--collision.action",
-            "none",
-            "--no-step-log",
-            "true",
-            "--no-warnings",
-            "true",
-            "--duration-log.disable",
-            "true",
-        ]
+        cmd = sumo_command(
+            net,
+            step_length=DT,
+            seed=int(rng.integers(0, 2**31 - 1)),
+            time_to_teleport=cfg.time_to_teleport,
+            lane_change_duration=cfg.lane_change_duration,
+            collision_action="none",  # the env scores contacts itself
+        )
         try:
             ls = start_sumo(cfg.interface, cmd)
         except SumoStartError as exc:
