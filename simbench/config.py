@@ -192,3 +192,26 @@ def load_toml(path: str | Path) -> dict[str, Any]:
 def replace(config: C, **changes: Any) -> C:
     """`dataclasses.replace` that re-validates."""
     return dataclasses.replace(config, **changes)  # type: ignore[type-var]
+
+
+def first_difference(old: Any, new: Any, prefix: str = "") -> str | None:
+    """The dotted key of the first difference between two JSON values (configs, dataset
+    fingerprints, model recipes), e.g. ``config.noise.white.sigma`` or ``variants[1]``;
+    None if they are equal. Keys are visited in sorted order; lists of unequal length differ
+    as a whole."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            where = f"{prefix}.{key}" if prefix else str(key)
+            if key not in old or key not in new:
+                return where
+            diff = first_difference(old[key], new[key], where)
+            if diff is not None:
+                return diff
+        return None
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for i, (a, b) in enumerate(zip(old, new)):
+            diff = first_difference(a, b, f"{prefix}[{i}]")
+            if diff is not None:
+                return diff
+        return None
+    return None if old == new else (prefix or "<root>")

@@ -1,6 +1,9 @@
-"""Vectorised polyline geometry: arclength resampling and rigid frame transforms."""
+"""Vectorised polyline geometry: arclength resampling, projection on a polyline and rigid frame
+transforms."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +37,57 @@ def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
     x = np.interp(targets, s, pts[:, 0])
     y = np.interp(targets, s, pts[:, 1])
     return np.stack([x, y], axis=1)
+
+
+class PolylineProjection(NamedTuple):
+    """The nearest point of a polyline to each of some query points (...).
+
+    segment: (...) int, index j of the nearest segment (from vertex j to j + 1).
+    t: (...) float in [0, 1], position of the nearest point along that segment.
+    point: (..., 2) float, the nearest point itself.
+    s: (...) float, its arclength from the first vertex (metres, along the vertices).
+    distance: (...) float, from the query point to it (metres).
+    cross: (...) float, segment vector × (query − segment start): > 0 where the query lies
+        left of the polyline's direction, < 0 right, 0 on its line.
+    """
+
+    segment: np.ndarray
+    t: np.ndarray
+    point: np.ndarray
+    s: np.ndarray
+    distance: np.ndarray
+    cross: np.ndarray
+
+
+def project_on_polyline(
+    line: np.ndarray, xy: np.ndarray, knots: np.ndarray | None = None
+) -> PolylineProjection:
+    """Project points `xy` (..., 2) on the polyline `line` (P >= 2, 2) (same frame, metres):
+    each on its nearest segment (the first of equally near ones). knots: (P,) the arclength at
+    every vertex, when the caller keeps them (they are the cumulated segment lengths)."""
+    line = np.asarray(line, dtype=np.float64)
+    xy = np.asarray(xy, dtype=np.float64)
+    a = line[:-1]
+    d = np.diff(line, axis=0)
+    dd = np.maximum((d * d).sum(-1), 1e-12)
+    if knots is None:
+        knots = np.concatenate([[0.0], np.cumsum(np.linalg.norm(d, axis=1))])
+    rel = xy[..., None, :] - a
+    t = np.clip((rel * d).sum(-1) / dd, 0.0, 1.0)
+    proj = a + t[..., None] * d
+    dist = np.linalg.norm(xy[..., None, :] - proj, axis=-1)
+    j = dist.argmin(-1)
+    t_j = np.take_along_axis(t, j[..., None], -1)[..., 0]
+    d_j = d[j]
+    rel_j = np.take_along_axis(rel, j[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    return PolylineProjection(
+        segment=j,
+        t=t_j,
+        point=np.take_along_axis(proj, j[..., None, None].repeat(2, -1), -2)[..., 0, :],
+        s=knots[j] + t_j * np.sqrt(dd[j]),
+        distance=np.take_along_axis(dist, j[..., None], -1)[..., 0],
+        cross=d_j[..., 0] * rel_j[..., 1] - d_j[..., 1] * rel_j[..., 0],
+    )
 
 
 def rotation(yaw: float) -> np.ndarray:

@@ -93,3 +93,22 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
             return {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise InputFileError(f"cannot read {path}: {exc}") from None
+
+
+def writable_dir(root: str | Path) -> Path:
+    """`root` as a directory this process can write files in, created if missing.
+
+    Raises `InputFileError` when `root` is a file, or when a file cannot be made in it (a
+    probe file is created and removed: permission bits alone miss read-only mounts).
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise InputFileError(f"output path exists and is not a directory: {root}")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=root, prefix=".write-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputFileError(f"output directory is not writable: {root} ({exc.strerror})") from None
+    return root

@@ -10,7 +10,7 @@ import pytest
 from simbench.bench.closed_loop import compact, map_source, shared_env_config, variant_env_config
 from simbench.bench.journal import JOURNAL_NAME, StageJournal, spec_hash
 from simbench.bench.presets import MAP_MATTERS_VARIANTS, PRESETS, get_preset, public_presets
-from simbench.bench.reference import first_difference, model_card
+from simbench.bench.reference import model_card
 from simbench.bench.report import number, validate_report
 from simbench.bench.stages import (
     bench_scenario,
@@ -20,6 +20,7 @@ from simbench.bench.stages import (
     predictor_config,
 )
 from simbench.cli import main
+from simbench.config import first_difference
 from simbench.env.rollouts.rollout import REPORTED
 from simbench.errors import ConfigError, DataError, InputFileError
 

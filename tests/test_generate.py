@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -17,14 +18,19 @@ from simbench.cli import main
 from simbench.data import open_dataset
 from simbench.data.generate import generate_dataset, with_overrides
 from simbench.data.journal import JOURNAL_NAME, Journal
-from simbench.data.manifest import COUNT_KEYS, ShardRecord, fingerprint
+from simbench.data.manifest import COUNT_KEYS, ShardRecord, fingerprint, fingerprint_difference
 from simbench.data.pipeline import SceneSeeds
 from simbench.data.shard import file_sha256
 from simbench.errors import DataError
 from simbench.scenario import load_scenario
+from simbench.sumo_install import SUMO_DISTRIBUTIONS, sumo_version
 from tests.test_data_sources import PLUGIN, tiny_scenario
 
 REPO = Path(__file__).resolve().parent.parent
+# How long a wait may take before the test calls it a hang. The waits below end as soon as
+# what they wait for happens; the cap only has to outlast a loaded machine (2 cores shared
+# with other jobs, spawned workers that are still importing simbench), so it is generous.
+HANG_S = 600.0
 
 TINY_TOML = """
 name = "tiny-cli"
@@ -130,6 +136,21 @@ def test_journal_drops_a_torn_last_line_and_rejects_another_fingerprint(tmp_path
         Journal.open(tmp_path, fingerprint({"a": 2}, 0))
 
 
+def test_the_fingerprint_records_the_sumo_version_and_compares_it_where_recorded():
+    fp = fingerprint({"a": 1}, 0)
+    installed = sumo_version()
+    assert installed is not None  # SUMO is a dependency
+    assert fp["sumo_version"] == installed
+    for dist in SUMO_DISTRIBUTIONS:
+        assert metadata.version(dist) in installed
+    assert fingerprint_difference(fp, fingerprint({"a": 1}, 0)) is None
+    assert fingerprint_difference({**fp, "sumo_version": "0.0.1"}, fp) == "sumo_version"
+    # A dataset made before the version was recorded keeps its fingerprint.
+    recorded_none = {k: v for k, v in fp.items() if k != "sumo_version"}
+    assert fingerprint_difference(recorded_none, fp) is None
+    assert fingerprint_difference(recorded_none, fingerprint({"a": 2}, 0)) == "config.a"
+
+
 def test_sigkill_mid_run_loses_nothing(tmp_path):
     """Kill `simbench generate` (the parent, as `kill -9` would) once the first shard is on
     disk; every shard visible by then is complete, the orphaned workers exit, and a rerun
@@ -153,23 +174,24 @@ def test_sigkill_mid_run_loses_nothing(tmp_path):
         stderr=subprocess.PIPE,
     )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + HANG_S
         # Wait until the first shard is journaled (it is renamed into place just before).
         journal = out / JOURNAL_NAME
         while not (journal.exists() and journal.read_bytes().count(b"\n") >= 2):
             assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline
+            assert time.monotonic() < deadline, f"no shard journaled in {HANG_S:g} s"
             time.sleep(0.005)
         os.kill(proc.pid, signal.SIGKILL)
-        assert proc.wait(10) == -signal.SIGKILL
-        # The orphaned spawn workers notice and exit (their watchdog), leaving the group empty.
-        deadline = time.monotonic() + 10
+        assert proc.wait(HANG_S) == -signal.SIGKILL
+        # The orphaned spawn workers notice and exit (their watchdog polls once a second, and
+        # one still importing simbench starts it only when done), leaving the group empty.
+        deadline = time.monotonic() + HANG_S
         while True:
             try:
                 os.killpg(proc.pid, 0)
             except ProcessLookupError:
                 break
-            assert time.monotonic() < deadline, "orphaned workers are still running"
+            assert time.monotonic() < deadline, f"orphaned workers still run after {HANG_S:g} s"
             time.sleep(0.05)
     finally:
         try:

@@ -5,7 +5,7 @@ import pytest
 from shapely.geometry import box
 
 from simbench.errors import ConfigError
-from simbench.geometry import ego_to_world, resample_polyline, world_to_ego
+from simbench.geometry import ego_to_world, project_on_polyline, resample_polyline, world_to_ego
 from simbench.roads import (
     BevRange,
     Lane,
@@ -114,6 +114,21 @@ def test_lane_coordinates_round_trip():
     s2, r2 = lane.local_coordinates(xy)
     np.testing.assert_allclose(s2, s, atol=1e-9)
     np.testing.assert_allclose(r2, r, atol=1e-9)
+
+
+def test_projection_on_a_polyline():
+    line = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    xy = np.array([[4.0, 2.0], [13.0, 7.0], [-3.0, 4.0], [10.0, 0.0]])
+    p = project_on_polyline(line, xy)
+    np.testing.assert_array_equal(p.segment, [0, 1, 0, 0])  # a tie goes to the first
+    np.testing.assert_allclose(p.t, [0.4, 0.7, 0.0, 1.0])
+    np.testing.assert_allclose(p.point, [[4.0, 0.0], [10.0, 7.0], [0.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_allclose(p.s, [4.0, 17.0, 0.0, 10.0])
+    np.testing.assert_allclose(p.distance, [2.0, 3.0, 5.0, 0.0])
+    # left of the direction > 0, right < 0; beyond the start on the line's extension: 0
+    assert p.cross[0] > 0 and p.cross[1] < 0 and p.cross[3] == 0
+    one = project_on_polyline(line, xy[1], knots=np.array([5.0, 15.0, 25.0]))
+    assert one.segment.shape == () and float(one.s) == 22.0
 
 
 def test_bad_elements_and_ranges():

@@ -29,7 +29,8 @@ ROOT = Path(simbench.__file__).resolve().parent
 LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
     # Top-level helpers that import nothing of simbench but each other: errors, config and
     # registries, atomic files, frames, executors (process pools, Ray), CLI argument types, the
-    # package data (scenarios, model configs, reference models), the SUMO installation.
+    # package data (scenarios, model configs, reference models), the SUMO installation,
+    # append-only JSON-lines journals.
     (
         "foundation",
         frozenset(
@@ -44,6 +45,7 @@ LAYERS: tuple[tuple[str, frozenset[str]], ...] = (
                 "cli_args",
                 "resources",
                 "sumo_install",
+                "journal",
             }
         ),
     ),

@@ -17,14 +17,13 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from simbench.errors import DataError, InputFileError
-from simbench.io import atomic_write_json, exclusive_dir
+from simbench.io import atomic_write_json, exclusive_dir, writable_dir
 
 JOURNAL_NAME = "journal.json"
 JOURNAL_VERSION = 1
@@ -53,8 +52,7 @@ class StageJournal:
         that is no bench output, and `DataError` when its journal was written for another
         header (naming the first differing key).
         """
-        root = Path(root)
-        _check_writable(root)
+        root = writable_dir(root)
         path = root / JOURNAL_NAME
         if not path.is_file():
             if any(p.name != WORK_DIR for p in root.iterdir()):
@@ -144,22 +142,9 @@ class StageJournal:
 def locked(root: str | Path) -> Iterator[None]:
     """Hold an advisory lock on the out directory `root` (created if needed), so that two
     benches never write the same one."""
-    root = Path(root)
-    _check_writable(root)
+    root = writable_dir(root)
     with exclusive_dir(root, f"another `simbench bench` is running in {root}"):
         yield
-
-
-def _check_writable(root: Path) -> None:
-    if root.exists() and not root.is_dir():
-        raise InputFileError(f"--out {root} exists and is not a directory")
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=root, prefix=".write-probe-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise InputFileError(f"output directory {root} is not writable ({exc.strerror})") from None
 
 
 def _remove(path: Path) -> None:

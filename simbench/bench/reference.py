@@ -27,6 +27,7 @@ from typing import Any
 
 from simbench import __version__
 from simbench.bench.journal import spec_hash
+from simbench.config import first_difference
 from simbench.errors import DataError, InputFileError, SimbenchError
 from simbench.io import atomic_write_bytes, atomic_write_json
 from simbench.resources import reference_root
@@ -45,26 +46,6 @@ def file_sha256(path: Path) -> str:
 
 def model_kind(name: str) -> str:
     return name.split("-", 1)[0]
-
-
-def first_difference(old: Any, new: Any, prefix: str = "") -> str | None:
-    """The dotted key path of the first difference between two JSON values (None if equal)."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        for key in sorted(set(old) | set(new)):
-            where = f"{prefix}.{key}" if prefix else str(key)
-            if key not in old or key not in new:
-                return where
-            diff = first_difference(old[key], new[key], where)
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
-        for i, (a, b) in enumerate(zip(old, new)):
-            diff = first_difference(a, b, f"{prefix}[{i}]")
-            if diff is not None:
-                return diff
-        return None
-    return None if old == new else (prefix or "<root>")
 
 
 def find_reference(root: Path, preset: str, name: str, recipe: dict[str, Any]) -> Path | None:
@@ -244,7 +225,6 @@ def model_card(meta: dict[str, Any]) -> str:
 __all__ = [
     "REFERENCE_ROOT",
     "find_reference",
-    "first_difference",
     "install_reference",
     "missing_reference_error",
     "model_card",

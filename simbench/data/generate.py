@@ -12,9 +12,7 @@ not depend on the number of workers, on the executor or on interruptions.
 from __future__ import annotations
 
 import importlib
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,9 +36,9 @@ from simbench.data.manifest import (
 )
 from simbench.data.pipeline import ScenePipeline
 from simbench.data.shard import file_sha256, write_shard
-from simbench.errors import ConfigError, DataError, InputFileError
+from simbench.errors import ConfigError, DataError
 from simbench.executors import ExecutorError, make_executor
-from simbench.io import exclusive_dir
+from simbench.io import exclusive_dir, writable_dir
 from simbench.scenario import Scenario
 
 
@@ -199,15 +197,7 @@ def import_plugins(plugins: Sequence[str]) -> None:
 
 
 def _prepare_dir(root: Path) -> Path:
-    if root.exists() and not root.is_dir():
-        raise InputFileError(f"output path exists and is not a directory: {root}")
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=root, prefix=".write-probe-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise InputFileError(f"output directory is not writable: {root} ({exc.strerror})") from None
+    writable_dir(root)
     ours = {MANIFEST_NAME, JOURNAL_NAME}
     entries = [p.name for p in root.iterdir()]
     if entries and not ours & set(entries):

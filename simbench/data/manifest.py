@@ -13,9 +13,11 @@ from typing import Any
 import numpy as np
 
 from simbench import __version__
+from simbench.config import first_difference
 from simbench.data.keyframe import Keyframe
 from simbench.errors import DataError
 from simbench.io import atomic_write_json
+from simbench.sumo_install import sumo_version
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -82,6 +84,8 @@ def fingerprint(
 
     inputs: sha256 of the files the config reads (e.g. {"road.sumo.net_file": digest}), kept
     under "inputs" when there are any, so that a changed file is a different dataset.
+    sumo_version: the SUMO that builds the networks and runs the traffic
+    (`simbench.sumo_install.sumo_version`), when one is installed.
     """
     fp = {
         "schema_version": SCHEMA_VERSION,
@@ -89,6 +93,9 @@ def fingerprint(
         "root_seed": root_seed,
         "config": config,
     }
+    sumo = sumo_version()
+    if sumo is not None:
+        fp["sumo_version"] = sumo
     if inputs:
         fp["inputs"] = dict(sorted(inputs.items()))
     return fp
@@ -96,32 +103,19 @@ def fingerprint(
 
 def fingerprint_difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
     """The first differing fingerprint key (versions and seed before the config and the
-    input files' digests), or None."""
-    for key in ("schema_version", "simbench_version", "root_seed", "config", "inputs"):
+    input files' digests), or None.
+
+    A `sumo_version` counts only where `old` records one: a dataset (or journal) written
+    before it was recorded keeps matching, as it did, and one made with another SUMO does not.
+    """
+    keys = ("schema_version", "simbench_version", "sumo_version", "root_seed", "config", "inputs")
+    for key in keys:
+        if key == "sumo_version" and key not in old:
+            continue
         diff = first_difference(old.get(key), new.get(key), key)
         if diff is not None:
             return diff
     return None
-
-
-def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
-    """The dotted key of the first difference between two JSON values, or None if equal."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            sub = f"{prefix}.{key}" if prefix else str(key)
-            if key not in a or key not in b:
-                return sub
-            diff = first_difference(a[key], b[key], sub)
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        for i, (x, y) in enumerate(zip(a, b)):
-            diff = first_difference(x, y, f"{prefix}[{i}]")
-            if diff is not None:
-                return diff
-        return None
-    return None if a == b else (prefix or "<root>")
 
 
 def build_manifest(

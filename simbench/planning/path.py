@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from simbench.geometry import project_on_polyline
 from simbench.planning import kernels
 from simbench.planning.config import PlannerConfig
 from simbench.roads.types import MapClass
@@ -119,15 +120,15 @@ def _lane_from_lines(
 def _project(ref: np.ndarray, s_ref: np.ndarray) -> tuple[float, float, float]:
     """Arclength s0, signed lateral offset d0 (left > 0) and heading of the reference at the
     ego's projection (the ego is the origin, heading 0)."""
-    a, d = ref[:-1], np.diff(ref, axis=0)
-    dd = np.maximum((d * d).sum(1), 1e-12)
-    t = np.clip(-(a * d).sum(1) / dd, 0.0, 1.0)
-    proj = a + t[:, None] * d
-    j = int(np.argmin(np.linalg.norm(proj, axis=1)))
-    heading = float(np.arctan2(d[j, 1], d[j, 0]))
-    rel = -proj[j]  # origin relative to its projection
+    proj = project_on_polyline(ref, np.zeros(2), s_ref)
+    j = int(proj.segment)
+    d = ref[j + 1] - ref[j]
+    heading = float(np.arctan2(d[1], d[0]))
+    rel = -proj.point  # origin relative to its projection
     normal = np.array([-np.sin(heading), np.cos(heading)])
-    return float(s_ref[j] + t[j] * STEP_M), float(rel @ normal), heading
+    # The reference is resampled every STEP_M metres of the line it follows: s counts them,
+    # not the chords between the samples.
+    return float(s_ref[j] + proj.t * STEP_M), float(rel @ normal), heading
 
 
 def _curve_speed(

@@ -14,7 +14,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from simbench.errors import ConfigError
-from simbench.geometry import polyline_length
+from simbench.geometry import polyline_length, project_on_polyline
 
 
 class MapClass(IntEnum):
@@ -119,22 +119,8 @@ class Lane:
     def local_coordinates(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lane coordinates (s, r) of world points `xy` (..., 2): projection on the nearest
         centerline segment; r > 0 left of the driving direction."""
-        xy = np.asarray(xy, dtype=np.float64)
-        a = self.centerline[:-1]
-        d = np.diff(self.centerline, axis=0)
-        dd = np.maximum((d * d).sum(-1), 1e-12)
-        rel = xy[..., None, :] - a
-        t = np.clip((rel * d).sum(-1) / dd, 0.0, 1.0)
-        proj = a + t[..., None] * d
-        dist = np.linalg.norm(xy[..., None, :] - proj, axis=-1)
-        j = dist.argmin(-1)
-        t_j = np.take_along_axis(t, j[..., None], -1)[..., 0]
-        d_j = d[j]
-        rel_j = np.take_along_axis(rel, j[..., None, None].repeat(2, -1), -2)[..., 0, :]
-        s = self._s[j] + t_j * np.sqrt(dd[j])  # type: ignore[attr-defined]
-        cross = d_j[..., 0] * rel_j[..., 1] - d_j[..., 1] * rel_j[..., 0]
-        r = np.sign(cross) * np.take_along_axis(dist, j[..., None], -1)[..., 0]
-        return s, r
+        proj = project_on_polyline(self.centerline, xy, self._s)  # type: ignore[attr-defined]
+        return proj.s, np.sign(proj.cross) * proj.distance
 
 
 @dataclass(frozen=True, eq=False)

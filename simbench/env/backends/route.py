@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from simbench.env.backends.signals import Link, NetworkLinks, route_signals
+from simbench.geometry import project_on_polyline
 from simbench.roads.types import RoadMap
 
 REACH_CAP_M = 2000.0
@@ -86,12 +87,8 @@ class Route:
     def locate(self, xy: np.ndarray) -> tuple[float, float]:
         """The arclength (m) of the projection of `xy` (2,) on the route, and the distance of
         `xy` from the route (m)."""
-        a, d = self.points[:-1], np.diff(self.points, axis=0)
-        dd = np.maximum((d * d).sum(1), 1e-12)
-        t = np.clip(((xy - a) * d).sum(1) / dd, 0.0, 1.0)
-        dist = np.linalg.norm(a + t[:, None] * d - xy, axis=1)
-        j = int(np.argmin(dist))
-        return float(self.s[j] + t[j] * np.sqrt(dd[j])), float(dist[j])
+        proj = project_on_polyline(self.points, xy, self.s)
+        return float(proj.s), float(proj.distance)
 
     def waypoint(self, xy: np.ndarray, ahead: float = WAYPOINT_AHEAD_M) -> tuple[np.ndarray, float]:
         """The world point (2,) `ahead` metres along the route past the projection of `xy`

@@ -15,21 +15,16 @@ removed once the results file is written.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from simbench import __version__
-from simbench.data.manifest import first_difference
+from simbench.config import first_difference
 from simbench.errors import ConfigError
-from simbench.io import atomic_write_bytes
+from simbench.journal import JsonlJournal
 from simbench.planning.config import DEFAULT_PLANNER
 
 JOURNAL_SUFFIX = ".progress.jsonl"
-
-
-def _line(obj: Any) -> bytes:
-    return (json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str) + "\n").encode()
 
 
 def input_digests(spec: Any) -> dict[str, str]:
@@ -74,55 +69,41 @@ def rollout_fingerprint(spec: Any) -> dict[str, Any]:
 class RolloutJournal:
     """Append-only record of the finished episodes of one rollout fingerprint."""
 
-    def __init__(self, path: Path, done: dict[int, list[dict[str, Any]]]) -> None:
-        self.path = path
+    def __init__(self, file: JsonlJournal, done: dict[int, list[dict[str, Any]]]) -> None:
+        self.file = file
+        self.path = file.path
         self.done = done
 
     @classmethod
     def open(cls, path: str | Path, fingerprint: dict[str, Any]) -> RolloutJournal:
         path = Path(path)
         if not path.exists():
-            atomic_write_bytes(path, _line({"fingerprint": fingerprint}))
-            return cls(path, {})
-        lines = path.read_bytes().split(b"\n")
-        try:
-            header = json.loads(lines[0])["fingerprint"]
-        except (IndexError, KeyError, TypeError, ValueError):
-            raise ConfigError(
-                f"unreadable rollout journal {path}; delete it to start over"
-            ) from None
+            return cls(JsonlJournal.create(path, fingerprint), {})
+        file = JsonlJournal(path)
+        header, entries = file.read(_episode, "rollout journal", ConfigError)
         diff = first_difference(header, fingerprint)
         if diff is not None:
             raise ConfigError(
                 f"{path} is the journal of a rollout with a different {diff}; delete it or "
                 "choose another --out"
             )
-        done: dict[int, list[dict[str, Any]]] = {}
-        kept = [lines[0]]
-        for line in lines[1:]:
-            try:
-                entry = json.loads(line)
-                episode, rows = int(entry["episode"]), entry["rows"]
-                if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-                    raise TypeError("rows")
-            except (ValueError, TypeError, KeyError):
-                continue  # torn (killed mid-write) or damaged: that episode runs again
-            done[episode] = rows
-            kept.append(line)
-        if len(kept) != len([x for x in lines if x]):
-            atomic_write_bytes(path, b"".join(x + b"\n" for x in kept))
-        return cls(path, done)
+        return cls(file, dict(entries))
 
     def record(self, episode: int, rows: list[dict[str, Any]]) -> None:
         """Append episode `episode`'s rows durably."""
-        with open(self.path, "ab") as f:
-            f.write(_line({"episode": episode, "rows": rows}))
-            f.flush()
-            os.fsync(f.fileno())
+        self.file.append({"episode": episode, "rows": rows})
         self.done[episode] = rows
 
     def remove(self) -> None:
-        self.path.unlink(missing_ok=True)
+        self.file.remove()
+
+
+def _episode(entry: Any) -> tuple[int, list[dict[str, Any]]]:
+    """(episode, rows) of one journal line; a `TypeError` when the rows are not objects."""
+    episode, rows = int(entry["episode"]), entry["rows"]
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise TypeError("rows")
+    return episode, rows
 
 
 def journal_path(out: str | Path) -> Path:
