@@ -144,7 +144,12 @@ def test_bench_scenario_overrides_only_what_it_says() -> None:
 
 
 def test_derived_seeds_are_stable_and_distinct() -> None:
-    assert derive_seed(0, "data/val") == derive_seed(0, "data/val")
+    # The values the bench's datasets and reference models were made with, whatever the
+    # process (no `hash()`, which Python salts per process): a change would silently make
+    # other datasets and refuse every reference.
+    assert derive_seed(0, "data/val") == 3491342375
+    assert derive_seed(1, "data/val") == 2924799375
+    assert derive_seed(0, "data/sweep") == 1295517402
     seeds = {derive_seed(s, label) for s in (0, 1) for label in ("data/val", "data/sweep")}
     assert len(seeds) == 4
 

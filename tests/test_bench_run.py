@@ -20,6 +20,8 @@ from simbench.cli import main
 from simbench.errors import DataError
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Every test here reads one complete bench run (about a minute on 2 cores).
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

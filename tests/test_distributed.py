@@ -310,6 +310,7 @@ def assert_logs_close(a: Path, b: Path, skip: tuple[str, ...] = ()) -> None:
                 assert float(x[key]) == pytest.approx(float(y[key]), rel=1e-5, abs=1e-7), key
 
 
+@pytest.mark.slow
 def test_ddp_gradient_equals_the_full_batch_gradient(ddp: Path) -> None:
     grads = load_file(str(ddp / "grads.safetensors"))
     for case in ("mapper-nogt", "mapper-one", "predictor"):
@@ -321,6 +322,7 @@ def test_ddp_gradient_equals_the_full_batch_gradient(ddp: Path) -> None:
         assert err <= GRAD_RTOL, case
 
 
+@pytest.mark.slow
 def test_mapper_ddp_equals_one_process(single: Path, ddp: Path) -> None:
     one, two = single / "m-single", ddp / "m-ddp"
     # rank 0 alone wrote: one log row per step, the same checkpoints, every rank's RNG state
@@ -350,6 +352,7 @@ def test_mapper_ddp_equals_one_process(single: Path, ddp: Path) -> None:
     assert noise <= 2 * ADAM_STEP * ck_one.step * cfg.train.lr
 
 
+@pytest.mark.slow
 def test_predictor_ddp_equals_one_process(single: Path, ddp: Path) -> None:
     one, two = single / "p-single", ddp / "p-ddp"
     assert_logs_close(one, two)
@@ -373,6 +376,7 @@ def test_predictor_ddp_equals_one_process(single: Path, ddp: Path) -> None:
     assert noise <= 2 * ADAM_STEP * ck_one.step * cfg.train.lr
 
 
+@pytest.mark.slow
 def test_ddp_resume_equals_uninterrupted(ddp: Path) -> None:
     for a, b in (("m-ddp", "m-resume"), ("pdrop-ddp", "pdrop-killed")):
         assert (ddp / a / "model.safetensors").read_bytes() == (

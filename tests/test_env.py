@@ -282,6 +282,7 @@ def test_highway_backend_moves_the_ego_by_the_bicycle_model():
     env.close()
 
 
+@pytest.mark.slow
 def test_ppo_trains_on_the_flattened_env(tmp_path):
     sb3 = pytest.importorskip("stable_baselines3")
     import torch

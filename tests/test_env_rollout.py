@@ -83,6 +83,7 @@ def test_bootstrap_and_paired_summary():
     assert "observation-lrpd" in format_table(summary)
 
 
+@pytest.mark.slow
 def test_rollouts_are_paired_and_identical_for_any_number_of_workers(tmp_path, capsys):
     sources = ["oracle", "observation-iid"]
     spec = RolloutSpec(

@@ -128,7 +128,13 @@ def test_check_env_passes_on_the_traffic_light_net(tls_net):
     env = gym.make("simbench/ClosedLoop-SUMO-v0", config=_config(tls_net, episode_s=1.0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        check_env(env.unwrapped)
+        check_env(env.unwrapped)  # raises on a space, seeding or step contract broken
+    # What it checked: a network whose lights the env reads, with the signal entries in
+    # every observation, inside the space (check_env's own steps are past: reset again).
+    obs, _ = env.reset(seed=0)
+    assert env.unwrapped._backend.links.signals
+    assert {"signal_mask", "signal_state", "signal_points", "signal_distance"} <= set(obs)
+    assert env.observation_space.contains(obs)
     env.close()
 
 

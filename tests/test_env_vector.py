@@ -55,6 +55,7 @@ def _vector(config: dict, actions: np.ndarray) -> tuple[list[dict], ClosedLoopVe
     return out, envs
 
 
+@pytest.mark.slow
 def test_make_vec_gives_the_batched_vector_env_and_checks_its_arguments():
     envs = gym.make_vec("simbench/ClosedLoop-v0", num_envs=2, config=SMALL)
     assert isinstance(envs, ClosedLoopVectorEnv)
@@ -96,6 +97,7 @@ def test_without_learned_models_each_env_repeats_a_lone_env_bit_for_bit():
                 assert np.array_equal(vector[k][key][i], value), (i, k, key)
 
 
+@pytest.mark.slow
 def test_learned_models_get_one_forward_per_round_equal_to_a_lone_env(
     mapper_run, predictor_run, one_torch_thread
 ):

@@ -44,7 +44,7 @@ def probe(i: int) -> tuple[int, str | None, str | None, int]:
     )
 
 
-@pytest.mark.parametrize("name", ["local", "ray"])
+@pytest.mark.parametrize("name", ["local", pytest.param("ray", marks=pytest.mark.slow)])
 def test_results_in_submission_order_with_one_thread_per_worker(request, name):
     if name == "ray":
         request.getfixturevalue("ray_cluster")
@@ -53,6 +53,7 @@ def test_results_in_submission_order_with_one_thread_per_worker(request, name):
     assert got == [(i, "1", "1", 1) for i in items]
 
 
+@pytest.mark.slow
 def test_ray_generate_gives_the_bytes_of_a_local_run(ray_cluster, tmp_path, capsys):
     from tests.test_data_sources import PLUGIN
     from tests.test_generate import TINY_TOML, dataset_bytes, run_cli
@@ -72,6 +73,7 @@ def test_ray_generate_gives_the_bytes_of_a_local_run(ray_cluster, tmp_path, caps
     assert local == distributed
 
 
+@pytest.mark.slow
 def test_ray_rollouts_give_the_results_of_a_local_run(ray_cluster):
     from simbench.env.rollouts.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
     from tests.test_env_rollout import TINY
@@ -97,6 +99,7 @@ def test_ray_rollouts_give_the_results_of_a_local_run(ray_cluster):
     )
 
 
+@pytest.mark.slow
 def test_an_error_in_a_ray_task_reaches_the_cli_as_one_line(ray_cluster, tmp_path, capsys):
     from tests.test_data_sources import PLUGIN
     from tests.test_generate import TINY_TOML, assert_one_line_error, run_cli
@@ -110,7 +113,7 @@ def test_an_error_in_a_ray_task_reaches_the_cli_as_one_line(ray_cluster, tmp_pat
     assert not (out / "manifest.json").exists()
 
 
-@pytest.mark.parametrize("name", ["local", "ray"])
+@pytest.mark.parametrize("name", ["local", pytest.param("ray", marks=pytest.mark.slow)])
 def test_a_dead_worker_is_an_executor_error(request, name):
     if name == "ray":
         request.getfixturevalue("ray_cluster")
@@ -148,6 +151,7 @@ def test_missing_ray_and_bad_executors_are_one_line_errors(tmp_path, capsys, mon
         make_executor("local", 0)
 
 
+@pytest.mark.slow
 def test_an_unreachable_cluster_is_a_one_line_error_before_any_file(tmp_path):
     pytest.importorskip("ray")
     with socket.socket() as s:  # a port nobody listens on once closed

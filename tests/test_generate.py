@@ -151,6 +151,7 @@ def test_the_fingerprint_records_the_sumo_version_and_compares_it_where_recorded
     assert fingerprint_difference(recorded_none, fingerprint({"a": 2}, 0)) == "config.a"
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_loses_nothing(tmp_path):
     """Kill `simbench generate` (the parent, as `kill -9` would) once the first shard is on
     disk; every shard visible by then is complete, the orphaned workers exit, and a rerun

@@ -303,6 +303,7 @@ def test_no_pickle_on_write_either(tmp_path: Path) -> None:
     assert not list(tmp_path.iterdir())  # nothing left behind, not even the temp file
 
 
+@pytest.mark.slow
 def test_a_write_the_os_refuses_is_one_line_and_leaves_no_partial_plot(ws: Path) -> None:
     # A file-size limit makes the PNG write fail the way a full disk does (an OSError from
     # write), without root or a real full disk.

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from simbench.cli import main
 from simbench.env.rollouts.journal import journal_path
 
@@ -29,6 +31,7 @@ def _argv(out: Path, *extra: str) -> list[str]:
             str(out), *extra]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_killed_rollout_resumes_to_the_bytes_of_an_uninterrupted_one(tmp_path, capsys):
     whole = tmp_path / "whole.json"
     table = tmp_path / "whole.csv"

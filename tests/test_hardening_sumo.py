@@ -122,10 +122,16 @@ def test_traci_envs_are_not_limited_to_one_per_process():
     first, second = _small(interface="traci"), _small(interface="traci")
     first.reset(seed=0)
     second.reset(seed=1)
-    first.step(np.zeros(2, np.float32))
-    second.step(np.zeros(2, np.float32))
+    # Two SUMO children at once, each stepping its own simulation.
+    children = [env.unwrapped._backend._ls._process for env in (first, second)]
+    assert children[0].pid != children[1].pid
+    assert all(child.poll() is None for child in children)
+    for env in (first, second):
+        obs, *_ = env.step(np.zeros(2, np.float32))
+        assert env.observation_space.contains(obs)
     first.close()
     second.close()
+    assert all(child.poll() is not None for child in children)  # both reaped
 
 
 def test_a_network_that_kills_sumo_is_a_one_line_start_error_under_traci(tmp_path):
