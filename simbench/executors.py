@@ -18,11 +18,15 @@ derived from the task index), so results do not depend on the executor or on `wo
 Results come back in submission order (`Executor.map_ordered`) or as each task finishes, with
 its index (`Executor.as_completed`). A `SimbenchError` raised in a task reaches the caller
 as itself; a worker that dies, or a cluster that cannot be reached, is an `ExecutorError`.
+The warnings a task in another process raises come back with its result and are raised again
+here, where Python's filters show each message once: a run prints a warning once, not once
+per worker process (each call of a process pool starts new ones).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import multiprocessing
 import os
@@ -30,6 +34,7 @@ import socket
 import sys
 import threading
 import time
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -146,6 +151,45 @@ def _call(
     return fn(item)
 
 
+# (category as "module:qualname", message) of the warnings a task raised.
+WarningRecord = tuple[str, str]
+
+
+def _call_reporting(
+    fn: Callable[[T], R],
+    item: T,
+    initializer: Callable[..., None] | None,
+    initargs: tuple[Any, ...],
+) -> tuple[R, tuple[WarningRecord, ...]]:
+    """`_call` in a worker process: its result, and the distinct warnings it raised (by
+    category name: a category need not unpickle in the parent), for `_raise_again`."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = _call(fn, item, initializer, initargs)
+    found = ((f"{w.category.__module__}:{w.category.__qualname__}", str(w.message)) for w in caught)
+    return result, tuple(dict.fromkeys(found))
+
+
+def _raise_again(outcome: tuple[R, tuple[WarningRecord, ...]]) -> R:
+    """The result of a `_call_reporting` task, after raising its warnings in this process
+    (where the filters' registry shows a message once)."""
+    result, records = outcome
+    for category_name, message in records:
+        warnings.warn(message, _category(category_name), stacklevel=1)
+    return result
+
+
+def _category(name: str) -> type[Warning]:
+    module, _, qualname = name.partition(":")
+    try:
+        found: Any = importlib.import_module(module)
+        for part in qualname.split("."):
+            found = getattr(found, part)
+    except (ImportError, AttributeError):
+        return UserWarning
+    return found if isinstance(found, type) and issubclass(found, Warning) else UserWarning
+
+
 def _watch_parent(parent_pid: int) -> None:
     """Pool initializer: exit when the parent is gone (it would otherwise wait forever)."""
 
@@ -197,7 +241,7 @@ class LocalExecutor(Executor):
             )
             try:
                 index = {
-                    pool.submit(_call, fn, item, self.initializer, self.initargs): i
+                    pool.submit(_call_reporting, fn, item, self.initializer, self.initargs): i
                     for i, item in enumerate(items)
                 }
                 pending = set(index)
@@ -205,7 +249,7 @@ class LocalExecutor(Executor):
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     # The successes of a batch first, so the caller keeps them before an error.
                     for future in sorted(finished, key=lambda f: f.exception() is not None):
-                        yield index[future], future.result()
+                        yield index[future], _raise_again(future.result())
             except BrokenProcessPool as exc:
                 raise ExecutorError(f"a worker process died ({exc})") from None
             finally:
@@ -242,7 +286,9 @@ class RayExecutor(Executor):
             return
         ray = self._ray
         started = self._connect(len(items))
-        task = ray.remote(_call).options(num_cpus=1, runtime_env={"env_vars": dict(THREAD_ENV)})
+        task = ray.remote(_call_reporting).options(
+            num_cpus=1, runtime_env={"env_vars": dict(THREAD_ENV)}
+        )
         in_flight: dict[Any, int] = {}
         submitted = 0
         try:
@@ -252,7 +298,7 @@ class RayExecutor(Executor):
                     in_flight[ref] = submitted
                     submitted += 1
                 (ref,), _ = ray.wait(list(in_flight), num_returns=1)
-                yield in_flight.pop(ref), self._get(ref)
+                yield in_flight.pop(ref), _raise_again(self._get(ref))
         finally:
             for ref in in_flight:
                 ray.cancel(ref)

@@ -13,6 +13,7 @@ import os
 import socket
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -32,10 +33,16 @@ def ray_cluster():
     ray.shutdown()
 
 
+class ProbeWarning(UserWarning):
+    """What every `probe` task warns."""
+
+
 def probe(i: int) -> tuple[int, str | None, str | None, int]:
-    """(i, the worker's OMP and OpenBLAS thread variables, torch's intra-op threads)."""
+    """(i, the worker's OMP and OpenBLAS thread variables, torch's intra-op threads); warns
+    `ProbeWarning` with the same message in every task."""
     import torch
 
+    warnings.warn("probed", ProbeWarning, stacklevel=1)
     return (
         i,
         os.environ.get("OMP_NUM_THREADS"),
@@ -49,8 +56,13 @@ def test_results_in_submission_order_with_one_thread_per_worker(request, name):
     if name == "ray":
         request.getfixturevalue("ray_cluster")
     items = [3, 0, 2, 1, 4]
-    got = list(make_executor(name, 2).map_ordered(probe, items))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")  # Python's own: a message once per location
+        got = list(make_executor(name, 2).map_ordered(probe, items))
     assert got == [(i, "1", "1", 1) for i in items]
+    # The workers' warnings are raised again here, once for the run, not once per task or
+    # worker process.
+    assert [(w.category, str(w.message)) for w in caught] == [(ProbeWarning, "probed")]
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ from simbench.metrics.safety.base import SafetyFrame
 from simbench.metrics.safety.traffic import TrafficNearby
 from simbench.roads import RoadBuild, make_road_source
 from simbench.traffic import Tracks, make_traffic_backend
-from simbench.traffic.density import ALONE_WARN_S
+from simbench.traffic.density import ALONE_WARN_S, SPARSE_TRAFFIC_MESSAGE, SparseTrafficWarning
 from simbench.traffic.sumo import SumoTrafficConfig, alone_s
 
 
@@ -121,8 +121,8 @@ def test_the_traffic_metric_counts_agents_in_the_patch_and_warns_once_when_alone
         assert metric.update(_frame(0.1, 20.0))["agents_in_patch"] == 1.0
         for k in range(steps + 50):
             assert metric.update(_frame(0.2 + 0.1 * k, 45.0))["agents_in_patch"] == 0.0
-    assert [str(w.message) for w in caught if w.category is RuntimeWarning] == [
-        TrafficNearby.MESSAGE.format(ALONE_WARN_S)
+    assert [str(w.message) for w in caught if w.category is SparseTrafficWarning] == [
+        SPARSE_TRAFFIC_MESSAGE
     ]
     summary = metric.summary()
     assert summary["alone_max_s"] == pytest.approx(0.1 * (steps + 50))

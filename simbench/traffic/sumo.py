@@ -25,7 +25,6 @@ scenes in parallel with separate processes, not threads.
 from __future__ import annotations
 
 import threading
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +36,7 @@ from simbench.errors import ConfigError, InputFileError, MissingDependencyError,
 from simbench.geometry import wrap_angle
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
-from simbench.traffic.density import ALONE_WARN_S, in_patch
+from simbench.traffic.density import ALONE_WARN_S, in_patch, warn_sparse_traffic
 from simbench.traffic.scene import AgentType, Scene, Tracks
 from simbench.traffic.sumo_connection import sumo_command
 from simbench.traffic.sumo_demand import (
@@ -221,13 +220,6 @@ def _add_demand(
     }
 
 
-_ALONE_MESSAGE = (
-    "the ego's 60 m x 30 m patch held no other vehicle for {:g} s or more: the traffic is "
-    "too sparse for this network (a rate per network thins out on a large one); set "
-    "traffic.sumo.vehicles_per_lane_km for traffic that scales with the network"
-)
-
-
 def alone_s(tracks: Tracks, ego: int) -> float:
     """The longest time (s) in which no other agent's centre was in the ego's patch
     (`simbench.traffic.density.in_patch`) while the ego was recorded."""
@@ -245,10 +237,10 @@ def alone_s(tracks: Tracks, ego: int) -> float:
 
 
 def warn_if_alone(seconds: float) -> None:
-    """Warn (once per process: the message is constant) when the ego was alone for at least
-    `ALONE_WARN_S`."""
+    """Warn (`simbench.traffic.density.warn_sparse_traffic`, once per run) when the ego was
+    alone for at least `ALONE_WARN_S`."""
     if seconds >= ALONE_WARN_S:
-        warnings.warn(_ALONE_MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
+        warn_sparse_traffic()
 
 
 class _Recorder:

@@ -34,7 +34,8 @@ Metrics (per episode):
 - ``traffic``: other vehicles whose centre is in the ego's patch (the default BEV, 60 m x 30 m
   around the ego, ego frame): ``agents_in_patch_mean`` per step and ``alone_max_s``, the
   longest time with none. When that reaches `ALONE_WARN_S` (`simbench.traffic.density`), a
-  `RuntimeWarning` (once per process) says the traffic is too sparse for the network.
+  `SparseTrafficWarning` (a `RuntimeWarning`, once per run) says the traffic is too sparse for
+  the network.
 - ``red_light``: 1 if the ego ever entered a traffic-light controlled connection (crossed its
   stop line) while its light was red (the env decides, `SafetyFrame.ran_red_light`);
   ``red_light_violations`` counts them.

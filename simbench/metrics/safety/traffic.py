@@ -3,21 +3,14 @@
 
 from __future__ import annotations
 
-import warnings
-
 from simbench.metrics.road_context import RoadContext
 from simbench.metrics.safety.base import SAFETY_METRICS, SafetyFrame, SafetyMetric
-from simbench.traffic.density import ALONE_WARN_S, in_patch
+from simbench.traffic.density import ALONE_WARN_S, in_patch, warn_sparse_traffic
 
 
 @SAFETY_METRICS.register("traffic")
 class TrafficNearby(SafetyMetric):
     name = "traffic"
-    MESSAGE = (
-        "the ego's 60 m x 30 m patch held no other vehicle for {:g} s: the traffic is too "
-        "sparse for this network (a rate per network thins out on a large one); set the "
-        "env's traffic.vehicles_per_lane_km (sumo backend) for traffic that scales with it"
-    )
 
     def reset(self, road: RoadContext, dt: float) -> None:
         super().reset(road, dt)
@@ -33,7 +26,7 @@ class TrafficNearby(SafetyMetric):
         self._run = 0 if n else self._run + 1
         self._longest = max(self._longest, self._run)
         if self._run == round(ALONE_WARN_S / self.dt):
-            warnings.warn(self.MESSAGE.format(ALONE_WARN_S), RuntimeWarning, stacklevel=2)
+            warn_sparse_traffic()  # once per run (see there)
         return {"agents_in_patch": float(n)}
 
     def summary(self) -> dict[str, float]:
