@@ -2,8 +2,9 @@
 
 - ``samples.png``: the paper's Figure 2 in spirit — one validation frame, the iid-Laplace and
   the LRPD mapper side by side, mean polylines and polylines sampled from each head.
-- ``sweep_nll.png``: NLL and KL to the truth of the probabilistic heads against ℓ, with the
-  oracle NLL as the floor.
+- ``sweep_nll.png``: the GT's NLL (left) and the covariance-only NLL at the observation
+  (right) of the iid-Laplace and LRPD mappers against ℓ, the right one with N(obs, Σ_true)'s
+  as a reference line.
 - ``sweep_forecast.png``: minADE6 / minFDE6 (all agents) of every predictor against ℓ.
 - ``sweep_safety.png``: closed-loop collision rate and composite score of iid and LRPD
   against ℓ, with 95 % intervals.
@@ -156,7 +157,7 @@ def write_plots(
     plot_sweep_safety(evals["closed_loop"], work / "sweep_safety.png")
     files = {
         f"Samples, iid-Laplace vs LRPD (validation frame {val[frame].frame_id})": "samples.png",
-        "NLL and KL to the truth against ℓ": "sweep_nll.png",
+        "GT's NLL and covariance-only NLL against ℓ": "sweep_nll.png",
         "Forecast error against ℓ": "sweep_forecast.png",
         "Closed-loop safety against ℓ": "sweep_safety.png",
     }
