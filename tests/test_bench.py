@@ -10,7 +10,7 @@ import pytest
 from simbench.bench.closed_loop import compact, map_source, shared_env_config, variant_env_config
 from simbench.bench.journal import JOURNAL_NAME, StageJournal, spec_hash
 from simbench.bench.presets import MAP_MATTERS_VARIANTS, PRESETS, get_preset, public_presets
-from simbench.bench.reference import first_difference, model_card
+from simbench.bench.reference import model_card
 from simbench.bench.report import number, validate_report
 from simbench.bench.stages import (
     bench_scenario,
@@ -20,6 +20,7 @@ from simbench.bench.stages import (
     predictor_config,
 )
 from simbench.cli import main
+from simbench.config import first_difference
 from simbench.env.rollouts.rollout import REPORTED
 from simbench.errors import ConfigError, DataError, InputFileError
 
@@ -146,7 +147,12 @@ def test_bench_scenario_overrides_only_what_it_says() -> None:
 
 
 def test_derived_seeds_are_stable_and_distinct() -> None:
-    assert derive_seed(0, "data/val") == derive_seed(0, "data/val")
+    # The values the bench's datasets and reference models were made with, whatever the
+    # process (no `hash()`, which Python salts per process): a change would silently make
+    # other datasets and refuse every reference.
+    assert derive_seed(0, "data/val") == 3491342375
+    assert derive_seed(1, "data/val") == 2924799375
+    assert derive_seed(0, "data/sweep") == 1295517402
     seeds = {derive_seed(s, label) for s in (0, 1) for label in ("data/val", "data/sweep")}
     assert len(seeds) == 4
 

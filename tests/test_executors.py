@@ -13,6 +13,7 @@ import os
 import socket
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -32,10 +33,16 @@ def ray_cluster():
     ray.shutdown()
 
 
+class ProbeWarning(UserWarning):
+    """What every `probe` task warns."""
+
+
 def probe(i: int) -> tuple[int, str | None, str | None, int]:
-    """(i, the worker's OMP and OpenBLAS thread variables, torch's intra-op threads)."""
+    """(i, the worker's OMP and OpenBLAS thread variables, torch's intra-op threads); warns
+    `ProbeWarning` with the same message in every task."""
     import torch
 
+    warnings.warn("probed", ProbeWarning, stacklevel=1)
     return (
         i,
         os.environ.get("OMP_NUM_THREADS"),
@@ -44,15 +51,21 @@ def probe(i: int) -> tuple[int, str | None, str | None, int]:
     )
 
 
-@pytest.mark.parametrize("name", ["local", "ray"])
+@pytest.mark.parametrize("name", ["local", pytest.param("ray", marks=pytest.mark.slow)])
 def test_results_in_submission_order_with_one_thread_per_worker(request, name):
     if name == "ray":
         request.getfixturevalue("ray_cluster")
     items = [3, 0, 2, 1, 4]
-    got = list(make_executor(name, 2).map_ordered(probe, items))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")  # Python's own: a message once per location
+        got = list(make_executor(name, 2).map_ordered(probe, items))
     assert got == [(i, "1", "1", 1) for i in items]
+    # The workers' warnings are raised again here, once for the run, not once per task or
+    # worker process.
+    assert [(w.category, str(w.message)) for w in caught] == [(ProbeWarning, "probed")]
 
 
+@pytest.mark.slow
 def test_ray_generate_gives_the_bytes_of_a_local_run(ray_cluster, tmp_path, capsys):
     from tests.test_data_sources import PLUGIN
     from tests.test_generate import TINY_TOML, dataset_bytes, run_cli
@@ -72,6 +85,7 @@ def test_ray_generate_gives_the_bytes_of_a_local_run(ray_cluster, tmp_path, caps
     assert local == distributed
 
 
+@pytest.mark.slow
 def test_ray_rollouts_give_the_results_of_a_local_run(ray_cluster):
     from simbench.env.rollouts.rollout import RolloutSpec, jsonable, run_rollouts, variant_config
     from tests.test_env_rollout import TINY
@@ -97,6 +111,7 @@ def test_ray_rollouts_give_the_results_of_a_local_run(ray_cluster):
     )
 
 
+@pytest.mark.slow
 def test_an_error_in_a_ray_task_reaches_the_cli_as_one_line(ray_cluster, tmp_path, capsys):
     from tests.test_data_sources import PLUGIN
     from tests.test_generate import TINY_TOML, assert_one_line_error, run_cli
@@ -110,7 +125,7 @@ def test_an_error_in_a_ray_task_reaches_the_cli_as_one_line(ray_cluster, tmp_pat
     assert not (out / "manifest.json").exists()
 
 
-@pytest.mark.parametrize("name", ["local", "ray"])
+@pytest.mark.parametrize("name", ["local", pytest.param("ray", marks=pytest.mark.slow)])
 def test_a_dead_worker_is_an_executor_error(request, name):
     if name == "ray":
         request.getfixturevalue("ray_cluster")
@@ -148,6 +163,7 @@ def test_missing_ray_and_bad_executors_are_one_line_errors(tmp_path, capsys, mon
         make_executor("local", 0)
 
 
+@pytest.mark.slow
 def test_an_unreachable_cluster_is_a_one_line_error_before_any_file(tmp_path):
     pytest.importorskip("ray")
     with socket.socket() as s:  # a port nobody listens on once closed

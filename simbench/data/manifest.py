@@ -12,10 +12,12 @@ from typing import Any
 import numpy as np
 
 from simbench import __version__
+from simbench.config import first_difference
 from simbench.data.keyframe import Keyframe
 from simbench.errors import DataError
 from simbench.io import atomic_write_json
 from simbench.io import read_json as read_json_value
+from simbench.sumo_install import sumo_version
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -23,7 +25,16 @@ COUNT_KEYS = ("scenes", "keyframes", "gt_elements", "observed", "false_positives
 # Every key a manifest and its shard records may hold: an unknown one is a hand edit or the
 # manifest of a newer simbench, whose meaning this version cannot know.
 MANIFEST_KEYS = frozenset(
-    {"schema_version", "simbench_version", "root_seed", "config", "inputs", "totals", "shards"}
+    {
+        "schema_version",
+        "simbench_version",
+        "sumo_version",
+        "root_seed",
+        "config",
+        "inputs",
+        "totals",
+        "shards",
+    }
 )
 RECORD_KEYS = frozenset({"index", "file", "scenes", "sha256", "bytes", "counts"})
 
@@ -88,6 +99,8 @@ def fingerprint(
 
     inputs: sha256 of the files the config reads (e.g. {"road.sumo.net_file": digest}), kept
     under "inputs" when there are any, so that a changed file is a different dataset.
+    sumo_version: the SUMO that builds the networks and runs the traffic
+    (`simbench.sumo_install.sumo_version`), when one is installed.
     """
     fp = {
         "schema_version": SCHEMA_VERSION,
@@ -95,6 +108,9 @@ def fingerprint(
         "root_seed": root_seed,
         "config": config,
     }
+    sumo = sumo_version()
+    if sumo is not None:
+        fp["sumo_version"] = sumo
     if inputs:
         fp["inputs"] = dict(sorted(inputs.items()))
     return fp
@@ -104,9 +120,16 @@ def fingerprint_difference(old: dict[str, Any], new: dict[str, Any]) -> str | No
     """The first differing fingerprint key (versions and seed before the config and the
     input files' digests), or None. An input file recorded with the same sha256 on both
     sides is the same input wherever it lies: its path is not compared (a dataset moved with
-    its scenario and network, or recorded by an older simbench with an absolute path)."""
+    its scenario and network, or recorded by an older simbench with an absolute path).
+
+    A `sumo_version` counts only where `old` records one: a dataset (or journal) written
+    before it was recorded keeps matching, as it did, and one made with another SUMO does not.
+    """
     old, new = _same_inputs_same_paths(old, new)
-    for key in ("schema_version", "simbench_version", "root_seed", "config", "inputs"):
+    keys = ("schema_version", "simbench_version", "sumo_version", "root_seed", "config", "inputs")
+    for key in keys:
+        if key == "sumo_version" and key not in old:
+            continue
         diff = first_difference(old.get(key), new.get(key), key)
         if diff is not None:
             return diff
@@ -133,26 +156,6 @@ def _same_inputs_same_paths(
         return {**fp, "config": {**config, "road": {**road, "params": kept}}}
 
     return (strip(old), strip(new)) if same else (old, new)
-
-
-def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
-    """The dotted key of the first difference between two JSON values, or None if equal."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for key in sorted(set(a) | set(b)):
-            sub = f"{prefix}.{key}" if prefix else str(key)
-            if key not in a or key not in b:
-                return sub
-            diff = first_difference(a[key], b[key], sub)
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        for i, (x, y) in enumerate(zip(a, b)):
-            diff = first_difference(x, y, f"{prefix}[{i}]")
-            if diff is not None:
-                return diff
-        return None
-    return None if a == b else (prefix or "<root>")
 
 
 def build_manifest(

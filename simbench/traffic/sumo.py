@@ -25,7 +25,6 @@ scenes in parallel with separate processes, not threads.
 from __future__ import annotations
 
 import threading
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,8 +36,15 @@ from simbench.errors import ConfigError, InputFileError, MissingDependencyError,
 from simbench.geometry import wrap_angle
 from simbench.roads.source import RoadBuild
 from simbench.traffic.backend import TRAFFIC_BACKENDS, TrafficBackend
-from simbench.traffic.density import ALONE_WARN_S, demand_advice, demand_setting, in_patch
+from simbench.traffic.density import (
+    ALONE_WARN_S,
+    demand_advice,
+    demand_setting,
+    in_patch,
+    warn_sparse_traffic,
+)
 from simbench.traffic.scene import AgentType, Scene, Tracks
+from simbench.traffic.sumo_connection import sumo_command
 from simbench.traffic.sumo_demand import (
     LONG_TRIP_LEAD_S,
     LONG_TRIP_MARGIN,
@@ -142,25 +148,14 @@ class SumoTrafficBackend(TrafficBackend):
         seed = int(rng.integers(0, 2**31 - 1))
         warmup = round(c.warmup_s / STEP_LENGTH)
         steps = round(c.duration_s / STEP_LENGTH)
-        cmd = [
-            "sumo",
-            "--net-file",
-            str(net),
-            "--step-length",
-            f"{STEP_LENGTH}",
-            "--seed",
-            str(seed),
-            "--time-to-teleport",
-            f"{c.time_to_teleport:g}",
-            "--lanechange.duration",
-            f"{c.lane_change_duration:g}",
-            "--no-step-log",
-            "true",
-            "--no-warnings",
-            "true",
-            "--duration-log.disable",
-            "true",
-        ]
+        cmd = sumo_command(
+            net,
+            step_length=STEP_LENGTH,
+            seed=seed,
+            time_to_teleport=c.time_to_teleport,
+            lane_change_duration=c.lane_change_duration,
+            collision_action="teleport",  # SUMO's default; the scene metadata counts them
+        )
         try:
             ls.start(cmd)
         except ls.TraCIException as exc:
@@ -233,12 +228,6 @@ def _add_demand(
     }
 
 
-_ALONE_MESSAGE = (
-    "the ego's 60 m x 30 m patch held no other vehicle for {:g} s or more: the traffic is "
-    "too sparse for this network; {}"
-)
-
-
 def alone_s(tracks: Tracks, ego: int) -> float:
     """The longest time (s) in which no other agent's centre was in the ego's patch
     (`simbench.traffic.density.in_patch`) while the ego was recorded."""
@@ -256,12 +245,11 @@ def alone_s(tracks: Tracks, ego: int) -> float:
 
 
 def warn_if_alone(seconds: float, advice: str = "") -> None:
-    """Warn (once per process and `advice`: the message is otherwise constant) when the ego
-    was alone for at least `ALONE_WARN_S`; `advice` says what is set and what to change
-    (`simbench.traffic.density.demand_advice`)."""
+    """Warn (`simbench.traffic.density.warn_sparse_traffic`, once per run and `advice`) when
+    the ego was alone for at least `ALONE_WARN_S`; `advice` says what is set and what to
+    change (`simbench.traffic.density.demand_advice`)."""
     if seconds >= ALONE_WARN_S:
-        advice = advice or "set traffic.sumo.vehicles_per_lane_km for denser traffic"
-        warnings.warn(_ALONE_MESSAGE.format(ALONE_WARN_S, advice), RuntimeWarning, stacklevel=2)
+        warn_sparse_traffic(advice or "set traffic.sumo.vehicles_per_lane_km for denser traffic")
 
 
 class _Recorder:
