@@ -57,7 +57,10 @@ def dataset_bytes(root: Path) -> dict[str, bytes]:
 
 
 def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
-    code = main(args)
+    try:
+        code = main(args)
+    except SystemExit as stop:  # refused by the argument parser itself (bounded counts)
+        code = stop.code
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -215,8 +218,8 @@ def test_sigkill_mid_run_loses_nothing(tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--scenes", "0"], "--scenes must be a positive number"),
-        (["--workers", "0"], "--workers must be >= 1"),
+        (["--scenes", "0"], "--scenes: must be an integer in [1, 10000000], got 0"),
+        (["--workers", "0"], "--workers: must be an integer in [1, 1024], got 0"),
         (["--scenario", "no-such-preset"], "config file not found"),
     ],
 )
@@ -233,9 +236,9 @@ def test_generate_rejects_unusable_output_dirs(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     code, _, err = run_cli([*base, "--out", str(blocker / "sub")], capsys)
-    assert_one_line_error(code, err, "output directory is not writable")
+    assert_one_line_error(code, err, "is below the file")
     code, _, err = run_cli([*base, "--out", str(blocker)], capsys)
-    assert_one_line_error(code, err, "exists and is not a directory")
+    assert_one_line_error(code, err, "is a file")
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

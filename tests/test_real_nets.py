@@ -160,7 +160,8 @@ def test_a_relative_net_file_is_relative_to_the_scenario_file(
 def test_the_example_city_scenario_builds_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     scenario = load_scenario(REPO / "scenarios" / "examples" / "city_net.toml")
-    assert Path(scenario.road.params["net_file"]).parent == REPO / "scenarios" / "examples"
+    examples = (REPO / "scenarios" / "examples").resolve()  # a link into simbench/resources
+    assert Path(scenario.road.params["net_file"]).parent == examples
     pipeline = ScenePipeline(scenario)
     road_map = pipeline.road_source.build(tmp_path, np.random.default_rng(0)).road_map
     assert all(s["count"] > 0 for k, s in road_map.stats().items() if k != "ped_crossing")
@@ -172,7 +173,13 @@ def test_built_in_scenarios_read_no_files_so_their_fingerprint_is_unchanged():
         pipeline = ScenePipeline(load_scenario(name))
         assert pipeline.input_digests() == {}
         fp = fingerprint(pipeline.resolved_config(), 0, pipeline.input_digests())
-        assert sorted(fp) == ["config", "root_seed", "schema_version", "simbench_version"]
+        assert sorted(fp) == [
+            "config",
+            "root_seed",
+            "schema_version",
+            "simbench_version",
+            "sumo_version",
+        ]
 
 
 def test_the_fingerprint_holds_the_nets_sha256_and_a_changed_net_is_refused(
@@ -187,10 +194,14 @@ def test_the_fingerprint_holds_the_nets_sha256_and_a_changed_net_is_refused(
     # Same file: the rerun reuses every shard. Another city under the same name: refused.
     again = generate_dataset(scenario, out, plugins=[PLUGIN], progress=False)
     assert again.reused == 2 and again.written == 0
+    cli_out = tmp_path / "cli-data"  # the CLI records the net relative to its scenario
+    args = ["generate", "--scenario", str(toml), "--out", str(cli_out), "--plugin", PLUGIN]
+    assert main(args) == 0
+    capsys.readouterr()
     shutil.copy(cached_net("lane_gaps", tmp_path_factory), net)
     with pytest.raises(DataError, match=r"different inputs\.road\.sumo\.net_file \(the file's"):
         generate_dataset(load_scenario(toml), out, plugins=[PLUGIN], progress=False)
-    code = main(["generate", "--scenario", str(toml), "--out", str(out), "--plugin", PLUGIN])
+    code = main(args)
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "net_file (the file's sha256)" in err[0]
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from simbench.config import check_choice, check_range
+from simbench.config import ADDED_FIELD, check_choice, check_range
 from simbench.errors import ConfigError
 
 MAP_UNCERTAINTY = ("none", "diag", "full2x2", "lowrank", "invariant", "correlations")
@@ -80,9 +80,10 @@ class PredictorConfig:
     map_embed_dim: int = 128
     map_encoder: str = "pooled"
     lane_anchor: bool = False
-    map_gate: str = "none"
-    map_dropout: float = 0.0
-    map_samples: int = 0
+    # added after the reference predictors were made: left out of their recipes at defaults
+    map_gate: str = field(default="none", metadata=ADDED_FIELD)
+    map_dropout: float = field(default=0.0, metadata=ADDED_FIELD)
+    map_samples: int = field(default=0, metadata=ADDED_FIELD)
     dropout: float = 0.1
     max_agents: int = 32
 
